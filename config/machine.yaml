@@ -1,0 +1,36 @@
+# The default machine: the paper's 2PRR Orthoglide (L = 1 m, sliders 0..1.5 m on the x and
+# y axes from a common origin) with a table travelling -1..1 m. The paper does not give the
+# table's axis; this one (45 degrees, origin (-0.5, -1.0)) lets all four strategies do the
+# paper's circle within limits, see the README ("Choosing the table axis").
+geometry:
+  link_lengths: [1.0, 1.0]            # L_a (AC), L_b (BC), metres
+  slider_a: {origin: [0.0, 0.0], direction_deg: 0.0}    # rho2 axis
+  slider_b: {origin: [0.0, 0.0], direction_deg: 90.0}   # rho3 axis
+  table:    {origin: [-0.5, -1.0], direction_deg: 45.0} # rho1 axis
+  working_mode: [1, 1]                # sigma_a, sigma_b
+
+joints:                               # metres, m/s, m/s^2, m/s^3
+  table:    {min: -1.0, max: 1.0, max_velocity: 1.0, max_acceleration: 5.0, max_jerk: 100.0}
+  slider_a: {min: 0.0, max: 1.5, max_velocity: 2.0, max_acceleration: 20.0, max_jerk: 500.0}
+  slider_b: {min: 0.0, max: 1.5, max_velocity: 2.0, max_acceleration: 20.0, max_jerk: 500.0}
+
+drives:                               # CANopen node ids; counts per metre of joint travel
+  table:    {node_id: 1, counts_per_meter: 100000000, following_error: 0.002}
+  slider_a: {node_id: 2, counts_per_meter: 100000000, following_error: 0.002}
+  slider_b: {node_id: 3, counts_per_meter: 100000000, following_error: 0.002}
+
+bus:
+  interface: virtual                  # virtual (in-process, simulated drives) or socketcan
+  channel: orthoglide
+  bitrate: 1000000
+  load_ceiling: 0.70
+  heartbeat_period: 0.1               # s, produced by each drive
+  feedback_timeout_cycles: 5
+
+motion:
+  cycle_time: 0.001                   # s, the CSP bus cycle
+  waypoint_interval: 0.01             # s, spacing of the planned poses Ruckig follows
+  path_tolerance: 10.0e-6             # m, largest deviation of the tool from the path
+  singularity_margin: 0.02            # smallest |sin| between links / |cos| link-slider
+  max_path_acceleration: 2.0          # m/s^2, tool along the path (time law)
+  max_path_jerk: 50.0                 # m/s^3

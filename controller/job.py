@@ -1,0 +1,154 @@
+"""Job files: which machine, which redundancy strategy, and the path on the work-piece.
+
+A job is read whole and checked before anything else happens; every mistake is a
+`ConfigError` naming the file, the line and the key. Paths are given in the table
+frame as segments (`line`, `arc`, `circle`) or as G-code (`gcode`), see the README.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from dataclasses import dataclass
+from pathlib import Path as FilePath
+
+from .config import ConfigError, Section, load_section
+from .machine import Machine, load_machine
+from .path import Arc, Line, Path, Segment
+from .timelaw import PathLimits, feed_for_duration
+
+STRATEGIES = ("fixed", "least_norm", "optimal", "global")
+
+
+@dataclass(frozen=True)
+class Job:
+    file: str
+    machine: Machine
+    strategy: str
+    path: Path
+    initial_table_position: float | None
+
+    @property
+    def path_limits(self) -> PathLimits:
+        return PathLimits(self.machine.motion.max_path_acceleration, self.machine.motion.max_path_jerk)
+
+
+def _feed(section: Section, length: float, limits: PathLimits) -> float:
+    """A segment's feed, given as `feed` (m/s) or as `duration` (s, rest to rest)."""
+    if "duration" in section and "feed" in section:
+        raise section.error("duration", "give either feed or duration, not both")
+    if "duration" in section:
+        duration = section.number("duration", above=0.0, unit="s")
+        try:
+            return feed_for_duration(length, duration, limits)
+        except ValueError as exc:
+            raise section.error("duration", str(exc)) from None
+    return section.number("feed", above=0.0, unit="m/s")
+
+
+def _direction(section: Section) -> float:
+    return 1.0 if section.string("direction", "ccw", choices=("ccw", "cw")) == "ccw" else -1.0
+
+
+def _line(section: Section, start: tuple[float, float], limits: PathLimits) -> Line:
+    end = section.vector("to", 2)
+    if math.dist(start, end) < 1e-9:
+        raise section.error("to", f"ends where it starts ({end[0]:g}, {end[1]:g}): a line needs a length")
+    segment = Line(start, end, _feed(section, math.dist(start, end), limits))
+    section.done()
+    return segment
+
+
+def _arc(section: Section, start: tuple[float, float], limits: PathLimits) -> Arc:
+    centre = section.vector("centre", 2)
+    radius = math.dist(start, centre)
+    if radius < 1e-9:
+        raise section.error("centre", "is the arc's start point: an arc needs a radius")
+    direction = _direction(section)
+    start_angle = math.atan2(start[1] - centre[1], start[0] - centre[0])
+    if ("end" in section) == ("sweep_deg" in section):
+        raise section.here_error("give exactly one of end or sweep_deg")
+    if "end" in section:
+        end = section.vector("end", 2)
+        end_radius = math.dist(end, centre)
+        if abs(end_radius - radius) > 1e-6:
+            raise section.error("end", f"is {end_radius:.6g} m from the centre but the start is "
+                                f"{radius:.6g} m from it")
+        turn = (math.atan2(end[1] - centre[1], end[0] - centre[0]) - start_angle) * direction
+        sweep = direction * (turn % (2 * math.pi) or 2 * math.pi)
+    else:
+        sweep_deg = section.number("sweep_deg", above=0.0, max=3600.0, unit="degrees")
+        sweep = direction * math.radians(sweep_deg)
+    segment = Arc(centre, radius, start_angle, sweep, _feed(section, radius * abs(sweep), limits))
+    section.done()
+    return segment
+
+
+def _circle(section: Section, start: tuple[float, float] | None, limits: PathLimits) -> Arc:
+    centre = section.vector("centre", 2)
+    diameter = section.number("diameter", above=0.0, unit="m")
+    start_angle = math.radians(section.number("start_angle_deg", 0.0, min=-360.0, max=360.0))
+    turns = section.number("turns", 1.0, above=0.0, max=100.0)
+    sweep = _direction(section) * 2 * math.pi * turns
+    radius = diameter / 2
+    arc_start = (centre[0] + radius * math.cos(start_angle), centre[1] + radius * math.sin(start_angle))
+    if start is not None and math.dist(start, arc_start) > 1e-9:
+        raise section.here_error(f"starts at ({arc_start[0]:.6g}, {arc_start[1]:.6g}) but the path "
+                                 f"is at ({start[0]:.6g}, {start[1]:.6g}); add a line to it first")
+    segment = Arc(centre, radius, start_angle, sweep, _feed(section, radius * abs(sweep), limits))
+    section.done()
+    return segment
+
+
+_SEGMENT_READERS = {"line": _line, "arc": _arc, "circle": _circle}
+
+
+def _segments(root: Section, limits: PathLimits) -> tuple[Segment, ...]:
+    start = root.vector("start", 2, None)
+    if "gcode" in root:
+        if "path" in root:
+            raise root.error("gcode", "give either path or gcode, not both")
+        from .gcode import read_gcode_section
+        return read_gcode_section(root.section("gcode"), start, limits)
+    segments: list[Segment] = []
+    for index, item, line in root.sequence("path"):
+        entry = Section(item, root.file, f"path[{index}]", line) if isinstance(item, dict) else None
+        if entry is None or len(item) != 1:
+            raise ConfigError(root.file, line, f"path[{index}]",
+                              f"must be one of {', '.join(_SEGMENT_READERS)} with its keys, "
+                              "e.g. '- line: {to: [0.1, 0.2], feed: 0.05}'")
+        kind = next(iter(item))
+        if kind not in _SEGMENT_READERS:
+            close = difflib.get_close_matches(str(kind), list(_SEGMENT_READERS), n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            raise entry.error(str(kind), f"unknown segment kind{hint}")
+        body = entry.section(kind)
+        here = segments[-1].end if segments else start
+        if here is None and kind != "circle":
+            raise root.error("start", f"is needed: path[{index}] is a {kind}, which starts where the path is")
+        segments.append(_SEGMENT_READERS[kind](body, here, limits))
+    return tuple(segments)
+
+
+def load_job(path: str | FilePath) -> Job:
+    """Read a job file and the machine file it names; raises `ConfigError` on any mistake."""
+    root = load_section(path)
+    machine_key = root.string("machine")
+    machine_file = FilePath(path).parent / machine_key
+    try:
+        machine = load_machine(machine_file)
+    except ConfigError as exc:
+        if exc.line is None and exc.message == "file not found":
+            raise root.error("machine", f"file not found: {machine_file}") from None
+        raise
+    strategy = root.string("strategy", "optimal", choices=STRATEGIES)
+    initial = root.number("initial_table_position", None, unit="m")
+    if initial is not None:
+        table = machine.joints[0]
+        if not table.min <= initial <= table.max:
+            raise root.error("initial_table_position",
+                             f"must be within the table's travel {table.min:g}..{table.max:g} m, got {initial:g}")
+    limits = PathLimits(machine.motion.max_path_acceleration, machine.motion.max_path_jerk)
+    segments = _segments(root, limits)
+    root.done()
+    return Job(str(path), machine, strategy, Path(segments), initial)

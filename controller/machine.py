@@ -1,0 +1,216 @@
+"""The machine file: geometry, joint limits, drives, bus and motion settings, checked whole.
+
+Everything downstream takes a `Machine`; nothing else reads the machine YAML. Joints are
+always ordered (table, slider_a, slider_b), matching rho = (rho1, rho2, rho3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError, Section, load_section
+from .kinematics import Geometry, unit
+
+JOINT_NAMES = ("table", "slider_a", "slider_b")
+
+
+@dataclass(frozen=True)
+class Joint:
+    """Travel and dynamic limits of one axis, in metres and seconds."""
+
+    name: str
+    min: float
+    max: float
+    max_velocity: float
+    max_acceleration: float
+    max_jerk: float
+
+
+@dataclass(frozen=True)
+class Drive:
+    """How one axis is reached on the bus and how metres become drive counts."""
+
+    name: str
+    node_id: int
+    counts_per_meter: float
+    sign: int
+    offset: float            # metres: the joint position at which the drive reads zero counts
+    following_error: float   # metres: largest |actual - commanded| before the job stops
+
+
+@dataclass(frozen=True)
+class Bus:
+    """Which CAN bus to use and how much of it the job may take."""
+
+    interface: str
+    channel: str
+    bitrate: int
+    load_ceiling: float
+    heartbeat_period: float
+    feedback_timeout_cycles: int
+
+
+@dataclass(frozen=True)
+class Motion:
+    """Settings shared by the planner and the setpoint stage."""
+
+    cycle_time: float
+    waypoint_interval: float
+    path_tolerance: float
+    singularity_margin: float
+    max_path_acceleration: float
+    max_path_jerk: float
+
+
+@dataclass(frozen=True)
+class Machine:
+    """A whole, validated machine file."""
+
+    file: str
+    geometry: Geometry
+    joints: tuple[Joint, Joint, Joint]
+    drives: tuple[Drive, Drive, Drive]
+    bus: Bus
+    motion: Motion
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([j.min for j in self.joints])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([j.max for j in self.joints])
+
+    @property
+    def max_velocity(self) -> np.ndarray:
+        return np.array([j.max_velocity for j in self.joints])
+
+    @property
+    def max_acceleration(self) -> np.ndarray:
+        return np.array([j.max_acceleration for j in self.joints])
+
+    @property
+    def max_jerk(self) -> np.ndarray:
+        return np.array([j.max_jerk for j in self.joints])
+
+
+def _axis(section: Section, key: str) -> tuple[np.ndarray, np.ndarray]:
+    axis = section.section(key)
+    origin = np.array(axis.vector("origin", 2))
+    direction = axis.number("direction_deg", min=-360.0, max=360.0, unit="degrees")
+    axis.done()
+    return origin, unit(direction)
+
+
+def _geometry(root: Section) -> Geometry:
+    geo = root.section("geometry")
+    links = geo.vector("link_lengths", 2, check=lambda i, v: None if v > 0 else
+                       f"item {i + 1} must be > 0 m, got {v:g}")
+    a0, ua = _axis(geo, "slider_a")
+    b0, ub = _axis(geo, "slider_b")
+    t0, ut = _axis(geo, "table")
+    mode = geo.vector("working_mode", 2, (1.0, 1.0), check=lambda i, v: None if v in (1.0, -1.0) else
+                      f"item {i + 1} must be 1 or -1, got {v:g}")
+    geo.done()
+    return Geometry(links[0], links[1], a0, ua, b0, ub, t0, ut, (int(mode[0]), int(mode[1])))
+
+
+def _joints(root: Section) -> tuple[Joint, ...]:
+    joints = root.section("joints")
+    result = []
+    for name in JOINT_NAMES:
+        j = joints.section(name)
+        low = j.number("min", unit="m")
+        high = j.number("max", unit="m")
+        if not low < high:
+            raise j.error("min", f"must be < max ({high:g} m), got {low:g}")
+        result.append(Joint(
+            name, low, high,
+            j.number("max_velocity", above=0.0, unit="m/s"),
+            j.number("max_acceleration", above=0.0, unit="m/s^2"),
+            j.number("max_jerk", above=0.0, unit="m/s^3"),
+        ))
+        j.done()
+    joints.done()
+    return tuple(result)
+
+
+def _drives(root: Section) -> tuple[Drive, ...]:
+    drives = root.section("drives")
+    result = []
+    for name in JOINT_NAMES:
+        d = drives.section(name)
+        result.append(Drive(
+            name,
+            d.integer("node_id", min=1, max=127),
+            d.number("counts_per_meter", above=0.0),
+            _sign(d),
+            d.number("offset", 0.0, unit="m"),
+            d.number("following_error", above=0.0, unit="m"),
+        ))
+        d.done()
+    for key in drives.data:
+        if key not in JOINT_NAMES:
+            raise drives.error(str(key), f"unknown drive: the machine has exactly the drives "
+                               f"{', '.join(JOINT_NAMES)}")
+    ids = [d.node_id for d in result]
+    for i, drive in enumerate(result):
+        if ids.index(drive.node_id) != i:
+            raise drives.section(drive.name).error("node_id", f"{drive.node_id} is already used by "
+                                                   f"{result[ids.index(drive.node_id)].name}")
+    drives.done()
+    return tuple(result)
+
+
+def _sign(section: Section) -> int:
+    sign = section.integer("sign", 1)
+    if sign not in (1, -1):
+        raise section.error("sign", f"must be 1 or -1, got {sign}")
+    return sign
+
+
+def _bus(root: Section) -> Bus:
+    bus = root.section("bus", None)
+    result = Bus(
+        bus.string("interface", "virtual", choices=("virtual", "socketcan")),
+        bus.string("channel", "orthoglide"),
+        bus.integer("bitrate", 1_000_000, min=10_000, max=1_000_000),
+        bus.number("load_ceiling", 0.70, above=0.0, max=1.0),
+        bus.number("heartbeat_period", 0.1, above=0.0, unit="s"),
+        bus.integer("feedback_timeout_cycles", 5, min=1),
+    )
+    bus.done()
+    return result
+
+
+def _motion(root: Section) -> Motion:
+    motion = root.section("motion", None)
+    cycle = motion.number("cycle_time", 0.001, above=0.0, max=0.1, unit="s")
+    waypoint = motion.number("waypoint_interval", 0.01, above=0.0, max=1.0, unit="s")
+    ratio = waypoint / cycle
+    if abs(ratio - round(ratio)) > 1e-9 * ratio:
+        raise motion.error("waypoint_interval", f"must be a whole number of cycles "
+                           f"({cycle:g} s), got {waypoint:g} s")
+    result = Motion(
+        cycle, waypoint,
+        motion.number("path_tolerance", 10e-6, above=0.0, unit="m"),
+        motion.number("singularity_margin", 0.02, min=0.0, max=1.0),
+        motion.number("max_path_acceleration", 2.0, above=0.0, unit="m/s^2"),
+        motion.number("max_path_jerk", 50.0, above=0.0, unit="m/s^3"),
+    )
+    motion.done()
+    return result
+
+
+def load_machine(path: str | Path) -> Machine:
+    """Read and check a machine file; raises `ConfigError` naming file, line and key."""
+    root = load_section(path)
+    machine = Machine(str(path), _geometry(root), _joints(root), _drives(root), _bus(root), _motion(root))
+    root.done()
+    return machine
+
+
+__all__ = ["Machine", "Joint", "Drive", "Bus", "Motion", "JOINT_NAMES", "load_machine", "ConfigError"]

@@ -1,0 +1,224 @@
+"""Redundancy resolution: choosing the table position rho1(t) for a path on the work-piece.
+
+Once rho1 is chosen at a path point, the sliders follow by inverse kinematics, so the
+tool is exactly on the path whatever the strategy. For a fixed point r_c, moving rho1
+with rho2, rho3 closed by inverse kinematics is exactly the self-motion along the
+one-dimensional null space of J (the paper's rho_h = (I - J^+ J) z): the paper's
+gradient projection and a search over rho1 explore the same set, and a global search
+over rho1 finds the minimum that a local gradient descent may miss.
+
+Strategies: `fixed` (table held), `least_norm` (rho' = J^+ r_c'), `optimal` (per-point
+global minimum of kappa) and `global` (the whole rho1(t) under the table's velocity and
+acceleration limits, minimising the worst and then the mean kappa).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kinematics as kin
+from .machine import Machine
+
+GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+
+
+def admissible_kappa(machine: Machine, xy: np.ndarray, rho1: np.ndarray, *, with_table: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """kappa and joints for table positions rho1 (broadcast against xy[..., 0]); inf where not admissible.
+
+    Admissible: C reachable, every joint within its travel, and the pose at least
+    `singularity_margin` away from both kinds of singularity.
+    """
+    geometry = machine.geometry
+    rho = kin.inverse(geometry, xy, rho1)
+    inside = np.all((rho >= machine.lower) & (rho <= machine.upper), axis=-1)
+    k, parallel, serial = kin.conditioning(geometry, xy, rho, with_table=with_table)
+    margin = machine.motion.singularity_margin
+    ok = inside & (parallel >= margin) & (serial >= margin)
+    return np.where(ok & np.isfinite(k), k, np.inf), rho
+
+
+def per_point_optimum(machine: Machine, xy: np.ndarray, grid_points: int = 64,
+                      iterations: int = 40) -> np.ndarray:
+    """The table position of least kappa for each path point (N,), NaN where none is admissible.
+
+    A grid over the table's whole travel brackets the global minimum for every point
+    at once; golden-section search then refines each bracket to ~1e-10 m.
+    """
+    table = machine.joints[0]
+    grid = np.linspace(table.min, table.max, grid_points)
+    k, _ = admissible_kappa(machine, xy[:, None, :], grid[None, :])
+    best = np.argmin(k, axis=1)
+    none = ~np.isfinite(k[np.arange(len(xy)), best])
+    step = grid[1] - grid[0]
+    low = np.maximum(grid[best] - step, table.min)
+    high = np.minimum(grid[best] + step, table.max)
+    best_x = grid[best].copy()
+    best_k = k[np.arange(len(xy)), best]
+
+    def evaluate(x: np.ndarray) -> np.ndarray:
+        value, _ = admissible_kappa(machine, xy, x)
+        better = value < best_k
+        best_x[better], best_k[better] = x[better], value[better]
+        return value
+
+    x1 = high - GOLDEN * (high - low)
+    x2 = low + GOLDEN * (high - low)
+    f1, f2 = evaluate(x1), evaluate(x2)
+    for _ in range(iterations):
+        left = f1 <= f2            # the minimum is in [low, x2]
+        high = np.where(left, x2, high)
+        low = np.where(left, low, x1)
+        x_new = np.where(left, high - GOLDEN * (high - low), low + GOLDEN * (high - low))
+        f_new = evaluate(x_new)
+        x1, x2, f1, f2 = (np.where(left, x_new, x2), np.where(left, x1, x_new),
+                          np.where(left, f_new, f2), np.where(left, f1, f_new))
+    best_x[none] = np.nan
+    return best_x
+
+
+def least_norm(machine: Machine, path_point, path_tangent, s: np.ndarray, rho1_start: float,
+               step: float = 1e-3) -> np.ndarray:
+    """rho1 at arc lengths s (sorted) integrating d rho/ds = J^+ dr_c/ds from rho1_start.
+
+    Classical RK4 on a uniform grid in s (the least-norm motion depends on the path,
+    not on the time law), then cubic Hermite interpolation with the exact slopes.
+    """
+    geometry = machine.geometry
+    length = float(s[-1])
+    steps = max(1, int(np.ceil(length / step)))
+    h = length / steps
+    # the path at every node and midpoint, evaluated at once; only rho1 is sequential
+    half = np.linspace(0.0, length, 2 * steps + 1)
+    points, tangents = path_point(half).tolist(), path_tangent(half).tolist()
+    rate = kin.least_norm_table_rate
+    values = np.empty(steps + 1)
+    slopes = np.empty(steps + 1)
+    y = rho1_start
+    k1 = rate(geometry, points[0], y, tangents[0])
+    values[0], slopes[0] = y, k1
+    try:
+        for i in range(steps):
+            mid, end = 2 * i + 1, 2 * i + 2
+            k2 = rate(geometry, points[mid], y + h / 2 * k1, tangents[mid])
+            k3 = rate(geometry, points[mid], y + h / 2 * k2, tangents[mid])
+            k4 = rate(geometry, points[end], y + h * k3, tangents[end])
+            y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            k1 = rate(geometry, points[end], y, tangents[end])
+            values[i + 1], slopes[i + 1] = y, k1
+    except (ValueError, ZeroDivisionError):      # the links cannot reach: no motion from here on
+        values[i + 1:], slopes[i + 1:] = np.nan, np.nan
+    return hermite(np.linspace(0.0, length, steps + 1), values, slopes, s)
+
+
+def hermite(nodes: np.ndarray, values: np.ndarray, slopes: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Cubic Hermite interpolation on sorted nodes."""
+    i = np.clip(np.searchsorted(nodes, x, side="right") - 1, 0, len(nodes) - 2)
+    h = nodes[i + 1] - nodes[i]
+    u = (x - nodes[i]) / h
+    h00 = (1 + 2 * u) * (1 - u) ** 2
+    h10 = u * (1 - u) ** 2
+    h01 = u * u * (3 - 2 * u)
+    h11 = u * u * (u - 1)
+    return h00 * values[i] + h10 * h * slopes[i] + h01 * values[i + 1] + h11 * h * slopes[i + 1]
+
+
+@dataclass(frozen=True)
+class BSpline:
+    """A uniform cubic B-spline: rho1(t) with control points c_{-1} .. c_{M+1}.
+
+    Its velocity lies within max|dc|/dt and its acceleration within max|d2c|/dt^2
+    (the convex-hull property of the derivative splines), which is how `global`
+    enforces the table's limits exactly on the continuous curve.
+    """
+
+    control: np.ndarray
+    interval: float
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        spans = len(self.control) - 3
+        x = np.clip(np.asarray(t) / self.interval, 0.0, spans)
+        k = np.minimum(np.floor(x).astype(int), spans - 1)
+        u = x - k
+        c = self.control
+        b0 = (1 - u) ** 3 / 6
+        b1 = (3 * u ** 3 - 6 * u ** 2 + 4) / 6
+        b2 = (-3 * u ** 3 + 3 * u ** 2 + 3 * u + 1) / 6
+        b3 = u ** 3 / 6
+        return b0 * c[k] + b1 * c[k + 1] + b2 * c[k + 2] + b3 * c[k + 3]
+
+
+def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
+                    knot_interval: float = 0.1, acceleration_bins: int = 8) -> BSpline:
+    """Dynamic programming over the B-spline's control points on a grid of table positions.
+
+    The state at knot k is (c_k, c_k - c_{k-1}); a transition picks c_{k+1}. The curve's
+    value at knot k is (c_{k-1} + 4 c_k + c_{k+1}) / 6, so each transition knows the exact
+    pose of the curve at that knot and its kappa. Bounds on the first and second
+    differences of c give the velocity and acceleration limits. Two passes: the first
+    minimises the worst kappa over the knots, the second the sum of kappa among the
+    schedules that reach that worst value. Start and end are at rest.
+    """
+    table = machine.joints[0]
+    knots = max(2, int(np.ceil(duration / knot_interval)))
+    dt = duration / knots
+    grid_step = table.max_acceleration * dt * dt / acceleration_bins
+    w = int(np.floor(table.max_velocity * dt / grid_step + 1e-9))    # velocity bins
+    a = acceleration_bins
+    below = int(np.floor((rho1_start - table.min) / grid_step + 1e-9))
+    above = int(np.floor((table.max - rho1_start) / grid_step + 1e-9))
+    grid = rho1_start + grid_step * np.arange(-below, above + 1)
+    n, start = len(grid), below
+    d_values = np.arange(-w, w + 1)
+    e_values = np.arange(-a, a + 1)
+    times = dt * np.arange(knots + 1)
+    xy = xy_at(times)                                               # (knots+1, 2)
+    # knot costs: kappa at knot k of value grid[i] + e*grid_step/6, shape (knots+1, n, 2a+1)
+    values = grid[None, :, None] + e_values[None, None, :] * grid_step / 6
+    cost, _ = admissible_kappa(machine, xy[:, None, None, :], np.broadcast_to(values, (knots + 1, n, 2 * a + 1)))
+
+    rows = np.arange(n)[:, None]
+
+    def solve(combine, allowed: float):
+        """Forward DP; returns the best total and the chosen control-point indices."""
+        c = np.where(cost <= allowed, cost, np.inf)
+        total = np.full((n, 2 * w + 1), np.inf)
+        total[start, w] = c[0, start, a]                # c_0 = c_1 = start: d_1 = 0
+        back = []
+        for k in range(1, knots):                       # choose c_{k+1}: cost at knot k
+            new = np.full_like(total, np.inf)
+            arg = np.zeros(total.shape, dtype=np.int16)
+            for e in e_values:                          # d_{k+1} = d_k + e; columns are d_{k+1}
+                src_rows = rows - d_values[None, :]     # i_k = i_{k+1} - d_{k+1}
+                src = np.clip(src_rows, 0, n - 1)
+                src_d = np.clip(d_values - e + w, 0, 2 * w)   # column of d_k
+                prev = total[src, src_d[None, :]]
+                ok_prev = (src_rows >= 0) & (src_rows < n) & (np.abs(d_values - e) <= w)[None, :]
+                candidate = np.where(ok_prev, combine(prev, c[k, src, e + a]), np.inf)
+                better = candidate < new
+                new = np.where(better, candidate, new)
+                arg = np.where(better, e, arg)
+            total = new
+            back.append(arg)
+        # the last transitions must come to rest: d_M = d_{M+1} = 0, cost at knot M with e = 0
+        final = combine(total[:, w], c[knots, :, a])
+        end = int(np.argmin(final))
+        best = final[end]
+        indices = [end, end]                           # c_{M+1}, c_M  (d_{M+1} = 0)
+        i, d = end, 0
+        for arg in reversed(back):                      # walk back from (i_k, d_k)
+            e = int(arg[i, d + w])
+            d_prev = d - e
+            i = i - d
+            d = d_prev
+            indices.append(i)
+        return best, indices
+
+    worst, _ = solve(np.maximum, np.inf)
+    if not np.isfinite(worst):
+        raise ValueError("no table schedule within the table's limits keeps every pose admissible")
+    _, indices = solve(np.add, worst * (1 + 1e-12))
+    indices = indices[::-1]                              # c_1 .. c_{M+1}
+    control = np.concatenate([[grid[start], grid[start]], grid[np.array(indices)]])
+    return BSpline(control, dt)

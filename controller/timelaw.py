@@ -1,0 +1,133 @@
+"""The time law s(t): how far along the path the tool is at each instant.
+
+The tool starts and ends at rest. Along each segment it moves at the segment's feed,
+with jerk-limited ramps (Ruckig, one degree of freedom) at the start and end, where
+the feed changes, and at corners. Corners (a break in the tangent) are exact stops:
+the tool never leaves the path, at the cost of stopping there. Where consecutive
+segments join smoothly, the tool passes the joint at the lower of the two feeds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import InputParameter, Ruckig, RuckigError, Trajectory
+
+from .path import Path
+
+
+@dataclass(frozen=True)
+class PathLimits:
+    """Limits of the tool's motion along the path (not the joints')."""
+
+    max_acceleration: float
+    max_jerk: float
+
+
+def _profile(start: float, end: float, v_start: float, v_end: float, feed: float,
+             limits: PathLimits) -> Trajectory:
+    """The time-optimal jerk-limited 1-D move from (start, v_start, 0) to (end, v_end, 0)."""
+    inp = InputParameter(1)
+    inp.current_position = [start]
+    inp.current_velocity = [v_start]
+    inp.current_acceleration = [0.0]
+    inp.target_position = [end]
+    inp.target_velocity = [v_end]
+    inp.target_acceleration = [0.0]
+    inp.max_velocity = [feed]
+    inp.max_acceleration = [limits.max_acceleration]
+    inp.max_jerk = [limits.max_jerk]
+    trajectory = Trajectory(1)
+    Ruckig(1).calculate(inp, trajectory)
+    return trajectory
+
+
+def _monotonic(trajectory: Trajectory) -> bool:
+    """True when the move never runs backwards along the path."""
+    extrema = trajectory.position_extrema[0]
+    start = trajectory.at_time(0.0)[0][0]
+    end = trajectory.at_time(trajectory.duration)[0][0]
+    return extrema.min >= start - 1e-12 and extrema.max <= end + 1e-12
+
+
+def rest_to_rest_duration(length: float, feed: float, limits: PathLimits) -> float:
+    """How long a lone segment of this length takes at this feed, from rest to rest."""
+    return _profile(0.0, length, 0.0, 0.0, feed, limits).duration
+
+
+def feed_for_duration(length: float, duration: float, limits: PathLimits) -> float:
+    """The feed at which a lone segment, from rest to rest, takes exactly `duration`.
+
+    Raises ValueError when even an unbounded feed cannot make it that fast.
+    """
+    fastest = rest_to_rest_duration(length, 1e6, limits)
+    if duration < fastest:
+        raise ValueError(f"cannot be done in {duration:g} s: the path limits need at least {fastest:.4g} s")
+    low, high = length / duration, 1e6        # duration(feed) decreases with the feed
+    for _ in range(200):
+        mid = 0.5 * (low + high)
+        if rest_to_rest_duration(length, mid, limits) > duration:
+            low = mid
+        else:
+            high = mid
+        if high - low <= 1e-13 * high:
+            break
+    return high
+
+
+@dataclass(frozen=True)
+class TimeLaw:
+    """s(t) over the whole path as a chain of 1-D Ruckig moves."""
+
+    starts: np.ndarray              # start time of each move
+    moves: tuple[Trajectory, ...]
+    duration: float
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, ds/dt, d2s/dt2) at times t (clamped to [0, duration])."""
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+        index = np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.moves) - 1)
+        out = np.empty((3,) + t.shape)
+        flat_t, flat_i = t.ravel(), index.ravel()
+        flat = out.reshape(3, -1)
+        for k in range(flat_t.size):
+            move = self.moves[flat_i[k]]
+            p, v, a = move.at_time(min(flat_t[k] - self.starts[flat_i[k]], move.duration))
+            flat[0, k], flat[1, k], flat[2, k] = p[0], v[0], a[0]
+        return out[0], out[1], out[2]
+
+
+def build_time_law(path: Path, limits: PathLimits) -> TimeLaw:
+    """Chain jerk-limited moves over the segments: stop at corners and at both ends."""
+    corners = set(path.corners())
+    count = len(path.segments)
+    feeds = [seg.feed for seg in path.segments]
+    # speed at each joint: 0 at the ends and at corners, else the lower neighbouring feed
+    speed = [0.0] + [0.0 if i in corners else min(feeds[i - 1], feeds[i]) for i in range(1, count)] + [0.0]
+    # backward pass: every segment must be able to brake from its entry to its exit speed
+    for i in range(count - 1, 0, -1):
+        if speed[i] > speed[i + 1] and _move(path, i, speed[i], speed[i + 1], feeds[i], limits) is None:
+            low, high = speed[i + 1], speed[i]
+            for _ in range(60):
+                mid = 0.5 * (low + high)
+                low, high = (mid, high) if _move(path, i, mid, speed[i + 1], feeds[i], limits) else (low, mid)
+            speed[i] = low
+    # forward pass: where a segment is too short to reach its exit speed, lower that speed
+    moves: list[Trajectory] = []
+    for i in range(count):
+        while (move := _move(path, i, speed[i], speed[i + 1], feeds[i], limits)) is None:
+            speed[i + 1] = 0.0 if speed[i + 1] < 1e-9 else 0.8 * speed[i + 1]
+        moves.append(move)
+    starts = np.concatenate([[0.0], np.cumsum([m.duration for m in moves])])
+    return TimeLaw(starts[:-1], tuple(moves), float(starts[-1]))
+
+
+def _move(path: Path, i: int, v_start: float, v_end: float, feed: float,
+          limits: PathLimits) -> Trajectory | None:
+    """Segment i's move between these joint speeds, or None if it would run backwards."""
+    try:
+        move = _profile(path.breaks[i], path.breaks[i + 1], v_start, v_end, feed, limits)
+    except RuckigError:
+        return None
+    return move if _monotonic(move) else None
