@@ -170,6 +170,10 @@ class Section:
         self._read.add(key)
         if key not in self.data or self.data[key] is None:
             if default is _MISSING:
+                unread = [str(k) for k in self.data if k not in self._read]
+                misspelt = difflib.get_close_matches(key, unread, n=1)
+                if misspelt and misspelt[0] != key:
+                    raise self.error(misspelt[0], f"unknown key (did you mean '{key}'?)")
                 raise ConfigError(self.file, self.line_of(key), self.key_path(key), "missing key")
             return default
         return self.data[key]
@@ -253,7 +257,7 @@ class Section:
             return Section(_Map(), self.file, self.key_path(key), self.line_of(key)) if default is None else value
         if not isinstance(value, dict):
             raise self.error(key, f"must be a mapping of keys to values, got {_type_name(value)}")
-        return Section(value, self.file, self.key_path(key), getattr(value, "line", self.line_of(key)))
+        return Section(value, self.file, self.key_path(key), self.line_of(key))
 
     def sequence(self, key: str) -> Iterator[tuple[int, Any, int | None]]:
         """Yield (index, item, line) of a non-empty list."""

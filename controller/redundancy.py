@@ -150,7 +150,7 @@ class BSpline:
 
 
 def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
-                    knot_interval: float = 0.1, acceleration_bins: int = 8) -> BSpline:
+                    grid_cells: int = 400, acceleration_bins: int = 8) -> BSpline:
     """Dynamic programming over the B-spline's control points on a grid of table positions.
 
     The state at knot k is (c_k, c_k - c_{k-1}); a transition picks c_{k+1}. The curve's
@@ -159,13 +159,16 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     differences of c give the velocity and acceleration limits. Two passes: the first
     minimises the worst kappa over the knots, the second the sum of kappa among the
     schedules that reach that worst value. Start and end are at rest.
+
+    The grid has `grid_cells` cells over the table's travel; the knot interval is chosen
+    so that the acceleration limit spans `acceleration_bins` cells per knot.
     """
     table = machine.joints[0]
-    knots = max(2, int(np.ceil(duration / knot_interval)))
+    grid_step = (table.max - table.min) / grid_cells
+    knots = max(2, int(np.ceil(duration / np.sqrt(acceleration_bins * grid_step / table.max_acceleration))))
     dt = duration / knots
-    grid_step = table.max_acceleration * dt * dt / acceleration_bins
-    w = int(np.floor(table.max_velocity * dt / grid_step + 1e-9))    # velocity bins
-    a = acceleration_bins
+    a = int(np.floor(table.max_acceleration * dt * dt / grid_step + 1e-9))   # acceleration bins
+    w = int(np.floor(table.max_velocity * dt / grid_step + 1e-9))             # velocity bins
     below = int(np.floor((rho1_start - table.min) / grid_step + 1e-9))
     above = int(np.floor((table.max - rho1_start) / grid_step + 1e-9))
     grid = rho1_start + grid_step * np.arange(-below, above + 1)

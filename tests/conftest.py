@@ -1,0 +1,43 @@
+"""Shared test helpers: the default machine and job files, and variants of them on disk."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config"
+MACHINE_FILE = CONFIG / "machine.yaml"
+PAPER_JOB = CONFIG / "jobs" / "paper-circle.yaml"
+
+
+def machine_text(**replacements: str) -> str:
+    """The default machine file with whole lines replaced: {old line start: new line}."""
+    lines = MACHINE_FILE.read_text().splitlines()
+    for start, new in replacements.items():
+        hits = [i for i, line in enumerate(lines) if line.lstrip().startswith(start)]
+        assert len(hits) == 1, f"{start!r} matches {len(hits)} lines"
+        indent = lines[hits[0]][: len(lines[hits[0]]) - len(lines[hits[0]].lstrip())]
+        lines[hits[0]] = indent + new
+    return "\n".join(lines) + "\n"
+
+
+@pytest.fixture
+def job_files(tmp_path):
+    """write(job_text, machine=None) -> job path; the machine defaults to the shipped one."""
+
+    def write(job: str, machine: str | None = None, name: str = "job.yaml") -> Path:
+        (tmp_path / "machine.yaml").write_text(machine if machine is not None else MACHINE_FILE.read_text())
+        path = tmp_path / name
+        path.write_text(job)
+        return path
+
+    return write
+
+
+PAPER_JOB_TEXT = """machine: machine.yaml
+strategy: optimal
+path:
+  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10.0}
+"""

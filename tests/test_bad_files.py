@@ -1,0 +1,154 @@
+"""Every kind of mistake in a job or machine file: exit 2 and one line FILE:LINE: key: what."""
+
+import re
+
+import pytest
+
+from controller.cli import main
+
+from conftest import MACHINE_FILE, PAPER_JOB_TEXT, machine_text
+
+CIRCLE = "  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10.0}\n"
+HEAD = "machine: machine.yaml\nstrategy: optimal\n"
+POCKET = HEAD + "start: [0.0, 0.4]\npath:\n  - line: {to: [0.2, 0.4], feed: 0.05}\n"
+
+
+def line_of(text: str, needle: str) -> int:
+    hits = [i + 1 for i, line in enumerate(text.splitlines()) if needle in line]
+    assert len(hits) == 1, (needle, hits)
+    return hits[0]
+
+
+# (name, job text, machine text or None, file that is wrong, needle for the line or None, key, message regex)
+MACHINE_CASES = [
+    ("link length negative", {"link_lengths": "link_lengths: [-1.0, 1.0]"}, "link_lengths",
+     "geometry.link_lengths", r"item 1 must be > 0 m, got -1"),
+    ("link lengths a string", {"link_lengths": "link_lengths: one metre"}, "link_lengths",
+     "geometry.link_lengths", r"must be a list of 2 numbers, got a string"),
+    ("link lengths of three", {"link_lengths": "link_lengths: [1, 1, 1]"}, "link_lengths",
+     "geometry.link_lengths", r"must be a list of 2 numbers, got a list of 3"),
+    ("working mode 2", {"working_mode": "working_mode: [1, 2]"}, "working_mode",
+     "geometry.working_mode", r"item 2 must be 1 or -1, got 2"),
+    ("direction a string", {"slider_a: {origin": "slider_a: {origin: [0.0, 0.0], direction_deg: east}"},
+     "slider_a: {origin",
+     "geometry.slider_a.direction_deg", r"must be a number, got a string \('east'\)"),
+    ("origin missing", {"slider_b: {origin": "slider_b: {direction_deg: 90.0}"}, "slider_b: {direction",
+     "geometry.slider_b.origin", r"missing key"),
+    ("table limits min > max", {"table:    {min": "table:    {min: 1.0, max: -1.0, max_velocity: 1.0, "
+                                                 "max_acceleration: 5.0, max_jerk: 100.0}"},
+     "table:    {min", "joints.table.min", r"must be < max \(-1 m\), got 1"),
+    ("velocity limit missing", {"slider_a: {min": "slider_a: {min: 0.0, max: 1.5, max_acceleration: 20.0, "
+                                                  "max_jerk: 500.0}"},
+     "slider_a: {min", "joints.slider_a.max_velocity", r"missing key"),
+    ("jerk limit negative", {"slider_b: {min": "slider_b: {min: 0.0, max: 1.5, max_velocity: 2.0, "
+                                               "max_acceleration: 20.0, max_jerk: -500.0}"},
+     "slider_b: {min", "joints.slider_b.max_jerk", r"must be > 0 m/s\^3, got -500"),
+    ("misspelt joint key", {"slider_a: {min": "slider_a: {min: 0.0, max: 1.5, max_velocity: 2.0, "
+                                              "max_acceleration: 20.0, max_jerk: 500.0, max_jerck: 1}"},
+     "slider_a: {min", "joints.slider_a.max_jerck", r"unknown key \(did you mean 'max_jerk'\?\)"),
+    ("duplicate node id", {"slider_a: {node_id": "slider_a: {node_id: 1, counts_per_meter: 100000000, "
+                                                 "following_error: 0.002}"},
+     "slider_a: {node_id", "drives.slider_a.node_id", r"1 is already used by table"),
+    ("node id out of range", {"slider_b: {node_id": "slider_b: {node_id: 200, counts_per_meter: 100000000, "
+                                                    "following_error: 0.002}"},
+     "slider_b: {node_id", "drives.slider_b.node_id", r"must be <= 127, got 200"),
+    ("a drive too few", {"slider_b: {node_id": "# no drive for slider_b"}, "drives:",
+     "drives.slider_b", r"missing key"),
+    ("a drive too many", {"slider_b: {node_id": "slider_b: {node_id: 3, counts_per_meter: 100000000, "
+                                                "following_error: 0.002}\n  spindle: {node_id: 4}"},
+     "spindle", "drives.spindle", r"unknown drive: the machine has exactly the drives table, slider_a, slider_b"),
+    ("unknown bus interface", {"interface:": "interface: pcan"}, "interface:",
+     "bus.interface", r"must be one of virtual, socketcan; got 'pcan'"),
+    ("cycle time negative", {"cycle_time:": "cycle_time: -0.001"}, "cycle_time:",
+     "motion.cycle_time", r"must be > 0 s, got -0.001"),
+    ("waypoints off the cycle grid", {"waypoint_interval:": "waypoint_interval: 0.0105"}, "waypoint_interval:",
+     "motion.waypoint_interval", r"must be a whole number of cycles"),
+    ("counts per metre a string", {"table:    {node_id": "table:    {node_id: 1, counts_per_meter: lots, "
+                                                        "following_error: 0.002}"},
+     "table:    {node_id", "drives.table.counts_per_meter", r"must be a number"),
+]
+
+JOB_CASES = [
+    ("machine key missing", "strategy: optimal\npath:\n" + CIRCLE, None, "machine", r"missing key"),
+    ("machine file missing", "machine: nowhere.yaml\npath:\n" + CIRCLE, "machine:", "machine",
+     r"file not found: .*nowhere.yaml"),
+    ("unknown strategy", "machine: machine.yaml\nstrategy: optimum\npath:\n" + CIRCLE, "strategy:", "strategy",
+     r"must be one of fixed, least_norm, optimal, global; got 'optimum' \(did you mean 'optimal'\?\)"),
+    ("misspelt top-level key", HEAD + "pth:\n" + CIRCLE, "pth:", "pth", r"unknown key \(did you mean 'path'\?\)"),
+    ("empty path", HEAD + "path: []\n", "path:", "path", r"must not be empty"),
+    ("path not a list", HEAD + "path: circle\n", "path:", "path", r"must be a list, got a string"),
+    ("unknown segment kind", HEAD + "path:\n  - cirle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10}\n",
+     "cirle", "path[0].cirle", r"unknown segment kind \(did you mean 'circle'\?\)"),
+    ("negative feed", POCKET + "  - arc: {centre: [0.2, 0.5], sweep_deg: 90, feed: -5}\n", "arc:",
+     "path[1].arc.feed", r"must be > 0 m/s, got -5"),
+    ("zero diameter", HEAD + "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0, duration: 10}\n",
+     "circle", "path[0].circle.diameter", r"must be > 0 m, got 0"),
+    ("line with no start", HEAD + "path:\n  - line: {to: [0.2, 0.4], feed: 0.05}\n", None, "start",
+     r"is needed: path\[0\] is a line"),
+    ("table start outside travel", HEAD + "initial_table_position: 3\npath:\n" + CIRCLE,
+     "initial_table_position", "initial_table_position", r"must be within the table's travel -1..1 m, got 3"),
+    ("circle too fast", HEAD + "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 0.5}\n",
+     "circle", "path[0].circle.duration", r"cannot be done in 0.5 s"),
+    ("target of three numbers", POCKET + "  - line: {to: [0.2, 0.5, 0.0], feed: 0.05}\n", "[0.2, 0.5, 0.0]",
+     "path[1].line.to", r"must be a list of 2 numbers, got a list of 3"),
+    ("feed and duration both", HEAD + "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0.8, "
+                                      "duration: 10, feed: 0.2}\n",
+     "circle", "path[0].circle.duration", r"give either feed or duration, not both"),
+    ("arc end off the circle", POCKET + "  - arc: {centre: [0.2, 0.5], end: [0.5, 0.5], feed: 0.05}\n", "arc:",
+     "path[1].arc.end", r"is 0.3 m from the centre but the start is 0.1 m from it"),
+    ("arc direction unknown", POCKET + "  - arc: {centre: [0.2, 0.5], sweep_deg: 90, direction: left, "
+                                       "feed: 0.05}\n", "arc:",
+     "path[1].arc.direction", r"must be one of ccw, cw; got 'left'"),
+    ("not a mapping", "- machine.yaml\n", None, "", r"must be a mapping of keys to values at the top level"),
+    ("YAML syntax", HEAD + "path:\n  - circle: {centre: [0.1, 0.55}\n", "circle", "", r"not valid YAML"),
+    ("segment with two kinds", HEAD + "path:\n  - {line: {to: [0, 0], feed: 1}, arc: {}}\n", "line", "path[0]",
+     r"must be one of line, arc, circle"),
+]
+
+
+def run_plan(capsys, path) -> tuple[int, str]:
+    code = main(["plan", str(path)])
+    err = capsys.readouterr().err
+    return code, err
+
+
+def check_error(code, err, file, line, key, message):
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    where = re.escape(str(file)) + (f":{line}" if line else r"(:\d+)?")
+    pattern = f"^error: {where}: " + (re.escape(key) + ": " if key else "") + message
+    assert re.search(pattern, lines[0]), (pattern, lines[0])
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("name,replace,needle,key,message", MACHINE_CASES, ids=[c[0] for c in MACHINE_CASES])
+def test_machine_mistake(capsys, job_files, name, replace, needle, key, message):
+    text = machine_text(**replace)
+    path = job_files(PAPER_JOB_TEXT, text)
+    code, err = run_plan(capsys, path)
+    check_error(code, err, path.parent / "machine.yaml", line_of(text, needle), key, message)
+
+
+@pytest.mark.parametrize("name,job,needle,key,message", JOB_CASES, ids=[c[0] for c in JOB_CASES])
+def test_job_mistake(capsys, job_files, name, job, needle, key, message):
+    path = job_files(job)
+    code, err = run_plan(capsys, path)
+    check_error(code, err, path, line_of(job, needle) if needle else None, key, message)
+
+
+def test_missing_job_file(capsys, tmp_path):
+    code, err = run_plan(capsys, tmp_path / "none.yaml")
+    check_error(code, err, tmp_path / "none.yaml", None, "", "file not found")
+
+
+def test_a_path_leaving_the_workspace_names_point_and_time(capsys, job_files):
+    path = job_files(HEAD + "path:\n  - circle: {centre: [2.5, 0.55], diameter: 0.8, duration: 10.0}\n")
+    code, err = run_plan(capsys, path)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert re.match(rf"^error: {re.escape(str(path))}: path point 0 \(t = 0.0000 s\) at \(2.9, 0.55\) m", err), err
+
+
+def test_the_shipped_machine_file_is_valid():
+    from controller.machine import load_machine
+    assert load_machine(MACHINE_FILE).drives[0].node_id == 1

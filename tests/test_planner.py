@@ -1,0 +1,168 @@
+"""The strategies on the paper's circle: exactness, optimality, convergence and limits."""
+
+import numpy as np
+import pytest
+
+from controller import kinematics as kin
+from controller import redundancy
+from controller.job import STRATEGIES, load_job
+from controller.planner import PlanError, dynamic_problems, plan_job, read_csv, write_csv
+from controller.timelaw import build_time_law
+
+from conftest import PAPER_JOB, PAPER_JOB_TEXT, machine_text
+
+
+@pytest.fixture(scope="module")
+def job():
+    return load_job(PAPER_JOB)
+
+
+@pytest.fixture(scope="module")
+def plans(job):
+    return {s: plan_job(job, s) for s in STRATEGIES}
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_every_strategy_keeps_the_tool_on_the_path_to_1e_9(job, plans, strategy):
+    plan = plans[strategy]
+    law = build_time_law(job.path, job.path_limits)
+    expected = job.path.point(law.sample(plan.t)[0])
+    tool = kin.forward(job.machine.geometry, plan.rho, plan.assembly)
+    assert np.max(np.linalg.norm(tool - expected, axis=1)) < 1e-9
+    circle = np.linalg.norm(tool - np.array([0.1, 0.55]), axis=1)
+    assert np.max(np.abs(circle - 0.4)) < 1e-9
+
+
+def test_all_strategies_start_from_the_same_kappa_optimal_pose(job, plans):
+    starts = {s: p.rho[0] for s, p in plans.items()}
+    for rho in starts.values():
+        np.testing.assert_allclose(rho, starts["optimal"], atol=1e-12)
+    table = np.linspace(-1, 1, 200001)
+    k, _ = redundancy.admissible_kappa(job.machine, plans["optimal"].xy[:1], table)
+    assert plans["optimal"].kappa[0] <= k.min() + 1e-12
+
+
+def test_fixed_table_never_moves(plans):
+    assert np.ptp(plans["fixed"].rho[:, 0]) == 0.0
+
+
+def test_optimal_matches_a_brute_force_search_per_point(job, plans):
+    plan = plans["optimal"]
+    picks = np.linspace(0, len(plan.t) - 1, 21).astype(int)
+    table = np.linspace(job.machine.joints[0].min, job.machine.joints[0].max, 100001)
+    k, _ = redundancy.admissible_kappa(job.machine, plan.xy[picks][:, None, :], table[None, :])
+    brute = k.min(axis=1)
+    assert np.all(plan.kappa[picks] <= brute + 1e-12)
+    assert np.all(plan.kappa[picks] >= brute - 1e-8)   # the grid's own resolution
+    np.testing.assert_allclose(plan.rho[picks, 0], table[np.argmin(k, axis=1)], atol=3e-5)
+
+
+def test_optimal_finds_the_global_minimum_where_kappa_has_several_local_minima(job_files):
+    """On a table along x from the sliders' origin, kappa(rho1) often has two or three minima."""
+    machine = machine_text(**{"table:    {origin": "table:    {origin: [0.0, 0.0], direction_deg: 0.0}"})
+    job = load_job(job_files(PAPER_JOB_TEXT, machine))
+    rng = np.random.default_rng(1)
+    xy = rng.uniform([-1.0, -1.0], [1.0, 1.5], (200, 2))
+    table = np.linspace(-1, 1, 20001)
+    k, _ = redundancy.admissible_kappa(job.machine, xy[:, None, :], table[None, :])
+    finite = np.where(np.isfinite(k), k, 1e300)
+    minima = ((finite[:, 1:-1] < finite[:, :-2]) & (finite[:, 1:-1] < finite[:, 2:])).sum(axis=1)
+    several = minima >= 2
+    assert several.sum() >= 5
+    best = redundancy.per_point_optimum(job.machine, xy)
+    reachable = np.isfinite(k.min(axis=1))
+    assert np.all(np.isnan(best[~reachable]))
+    got, _ = redundancy.admissible_kappa(job.machine, xy, np.nan_to_num(best))
+    assert np.all(got[reachable] <= k.min(axis=1)[reachable] + 1e-9)
+    # and it is the global basin, not a local one: next to the brute-force argmin
+    np.testing.assert_allclose(best[several], table[np.argmin(k, axis=1)][several], atol=2e-4)
+
+
+def test_optimal_reports_points_whose_optimum_sits_on_a_joint_limit(job_files):
+    machine = machine_text(**{"table:    {min": "table:    {min: 0.2, max: 1.0, max_velocity: 1.0, "
+                                                 "max_acceleration: 5.0, max_jerk: 100.0}"})
+    job = load_job(job_files(PAPER_JOB_TEXT, machine))
+    plan = plan_job(job, "optimal")
+    on_min = np.abs(plan.rho[:, 0] - 0.2) < 1e-6
+    assert on_min.any() and not on_min.all()
+    np.testing.assert_array_equal(plan.on_limit, on_min)
+    assert "table min" in plan.limits_touched(job.machine)
+    table = np.linspace(0.2, 1.0, 80001)
+    picks = np.flatnonzero(on_min)[::200]
+    k, _ = redundancy.admissible_kappa(job.machine, plan.xy[picks][:, None, :], table[None, :])
+    assert np.all(np.argmin(k, axis=1) == 0)     # brute force agrees: the optimum is the limit
+
+
+def test_least_norm_converges_under_step_refinement(job):
+    law = build_time_law(job.path, job.path_limits)
+    s = law.sample(np.linspace(0, law.duration, 501))[0]
+    start = plan_job(job, "least_norm").rho[0, 0]
+    runs = [redundancy.least_norm(job.machine, job.path.point, job.path.tangent, s, start, step)
+            for step in (0.08, 0.04, 0.02, 0.01)]
+    errors = [np.max(np.abs(a - b)) for a, b in zip(runs, runs[1:])]
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[1] / errors[2] > 8          # fourth order: about 16 per halving
+    assert errors[2] < 1e-7
+
+
+def test_least_norm_moves_with_the_pseudo_inverse(job, plans):
+    """d rho1/ds along the plan equals (J^+ dr/ds)_1 at the same poses."""
+    plan = plans["least_norm"]
+    law = build_time_law(job.path, job.path_limits)
+    s = law.sample(plan.t)[0]
+    moving = slice(2000, 8000, 100)
+    rate = np.gradient(plan.rho[:, 0], s)[moving]
+    tangents = job.path.tangent(s[moving])
+    expected = [kin.least_norm_table_rate(job.machine.geometry, xy.tolist(), float(r1), tg.tolist())
+                for xy, r1, tg in zip(plan.xy[moving], plan.rho[moving, 0], tangents)]
+    np.testing.assert_allclose(rate, expected, atol=1e-5)
+
+
+def _fd_velocity_acceleration(plan):
+    v = np.diff(plan.rho[:, 0]) / np.diff(plan.t)
+    a = np.diff(v) / np.diff(plan.t)[1:]
+    return np.abs(v).max(), np.abs(a).max()
+
+
+def test_global_respects_the_table_velocity_and_acceleration_limits(job, plans):
+    v, a = _fd_velocity_acceleration(plans["global"])
+    table = job.machine.joints[0]
+    assert v <= table.max_velocity * (1 + 1e-6) and a <= table.max_acceleration * (1 + 1e-3)
+
+
+def test_global_is_never_worse_than_least_norm(plans):
+    assert plans["global"].kappa.max() <= plans["least_norm"].kappa.max() + 1e-12
+
+
+def test_global_is_feasible_where_optimal_is_not(job_files):
+    machine = machine_text(**{"table:    {min": "table:    {min: -1.0, max: 1.0, max_velocity: 0.12, "
+                                                 "max_acceleration: 0.5, max_jerk: 100.0}"})
+    job = load_job(job_files(PAPER_JOB_TEXT, machine))
+    optimal = plan_job(job, "optimal")
+    assert any("table velocity" in p for p in dynamic_problems(optimal, job.machine))
+    glob = plan_job(job, "global")
+    v, a = _fd_velocity_acceleration(glob)
+    assert v <= 0.12 * (1 + 1e-6) and a <= 0.5 * (1 + 1e-3)
+    assert not [p for p in dynamic_problems(glob, job.machine) if p.startswith("table")]
+    assert glob.kappa.max() <= plan_job(job, "least_norm").kappa.max() + 1e-12
+    assert glob.kappa.max() < plan_job(job, "fixed").kappa.max()
+
+
+def test_paper_figures_fixed_is_near_singular_and_optimisation_wins(plans):
+    assert plans["fixed"].kappa.max() > 50
+    assert plans["optimal"].kappa.max() < plans["least_norm"].kappa.max() < plans["fixed"].kappa.max()
+    assert plans["optimal"].kappa.mean() < plans["least_norm"].kappa.mean()
+
+
+def test_plan_csv_round_trips(plans, tmp_path):
+    write_csv(plans["optimal"], tmp_path / "p.csv")
+    assert (tmp_path / "p.csv").read_text().splitlines()[0] == "t,x,y,rho1,rho2,rho3,kappa"
+    data = read_csv(tmp_path / "p.csv")
+    np.testing.assert_allclose(data[:, 3:6], plans["optimal"].rho, atol=1e-11)
+
+
+def test_a_path_through_a_singular_region_is_refused_with_point_and_time(job_files):
+    job = load_job(job_files("machine: machine.yaml\nstrategy: fixed\ninitial_table_position: 0.9\n"
+                             "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10.0}\n"))
+    with pytest.raises(PlanError, match=r"path point \d+ \(t = [\d.]+ s\)"):
+        plan_job(job)
