@@ -29,8 +29,10 @@ bus:
 
 motion:
   cycle_time: 0.001                   # s, the CSP bus cycle
-  waypoint_interval: 0.01             # s, spacing of the planned poses Ruckig follows
+  waypoint_interval: 0.005            # s, spacing of the planned poses Ruckig follows
   path_tolerance: 10.0e-6             # m, largest deviation of the tool from the path
   singularity_margin: 0.02            # smallest |sin| between links / |cos| link-slider
   max_path_acceleration: 2.0          # m/s^2, tool along the path (time law)
   max_path_jerk: 50.0                 # m/s^3
+
+home: [0.0, 0.75, 0.75]               # rho1, rho2, rho3 (m): the rest pose; jobs start with a move from it

@@ -74,6 +74,58 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def _start_pose(args, job):
+    """The pose the approach move starts from: --from, else the machine's home, else none."""
+    if getattr(args, "start", None):
+        try:
+            pose = np.array([float(v) for v in args.start.split(",")])
+        except ValueError:
+            pose = np.empty(0)
+        if pose.shape != (3,):
+            raise UserError(f"--from: give three joint positions in metres, e.g. 0,0.75,0.75; got '{args.start}'")
+        return pose
+    return job.machine.home
+
+
+def _setpoints(args, job):
+    from . import setpoints
+
+    try:
+        plan = plan_job(job, args.strategy)
+        stream = setpoints.generate(job, _start_pose(args, job), plan)
+        report = setpoints.validate(stream, job.machine)
+    except (PlanError, setpoints.SetpointError) as exc:
+        raise UserError(f"{args.job}: {exc}") from None
+    return stream, report
+
+
+def print_stream_report(job, stream, report) -> None:
+    machine = job.machine
+    cycle_ms = machine.motion.cycle_time * 1e3
+    approach = stream.path_start * machine.motion.cycle_time
+    print(f"{len(stream.position)} cycles of {cycle_ms:g} ms ({stream.t[-1]:.3f} s): "
+          f"approach {approach:.3f} s, path {stream.path_duration:.3f} s ({stream.plan.strategy})")
+    print(f"stretch against the plan: {stream.stretch * 100:.3f} % (time scale {stream.time_scale:.4f})")
+    print(f"peak use of the limits   {'  '.join(f'{j.name:>9}' for j in machine.joints)}")
+    for name, values in (("velocity", report.velocity), ("acceleration", report.acceleration), ("jerk", report.jerk)):
+        print(f"  {name:<22} {'  '.join(f'{100 * v:8.1f}%' for v in values)}")
+    print(f"largest path deviation: {report.path_deviation * 1e6:.3f} um "
+          f"(path_tolerance {machine.motion.path_tolerance * 1e6:g} um)")
+
+
+def cmd_setpoints(args) -> int:
+    from .setpoints import write_csv as write_setpoints
+
+    job = _job(args)
+    stream, report = _setpoints(args, job)
+    print(f"{args.job}: setpoint stream valid")
+    print_stream_report(job, stream, report)
+    if args.out:
+        write_setpoints(stream, args.out)
+        print(f"wrote {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="orthoglide", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log what the controller does")
@@ -84,6 +136,14 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--strategy", choices=STRATEGIES, help="override the job's strategy")
     plan.add_argument("--out", help="CSV file: t,x,y,rho1,rho2,rho3,kappa")
     plan.set_defaults(run=cmd_plan)
+
+    setpoints = commands.add_parser("setpoints", help="generate and validate the jerk-limited setpoint stream")
+    setpoints.add_argument("job")
+    setpoints.add_argument("--strategy", choices=STRATEGIES, help="override the job's strategy")
+    setpoints.add_argument("--from", dest="start", metavar="R1,R2,R3",
+                           help="joint positions (m) the approach starts from (default: the machine's home)")
+    setpoints.add_argument("--out", help="CSV file: t,rho1,rho2,rho3,v1,v2,v3")
+    setpoints.set_defaults(run=cmd_setpoints)
 
     compare = commands.add_parser("compare", help="run every strategy on a job; write figures and summary.csv")
     compare.add_argument("job")

@@ -75,6 +75,7 @@ class Machine:
     drives: tuple[Drive, Drive, Drive]
     bus: Bus
     motion: Motion
+    home: np.ndarray | None = None   # (3,) m: where the machine rests between jobs, if known
 
     @property
     def lower(self) -> np.ndarray:
@@ -189,7 +190,7 @@ def _bus(root: Section) -> Bus:
 def _motion(root: Section) -> Motion:
     motion = root.section("motion", None)
     cycle = motion.number("cycle_time", 0.001, above=0.0, max=0.1, unit="s")
-    waypoint = motion.number("waypoint_interval", 0.01, above=0.0, max=1.0, unit="s")
+    waypoint = motion.number("waypoint_interval", 0.005, above=0.0, max=1.0, unit="s")
     ratio = waypoint / cycle
     if abs(ratio - round(ratio)) > 1e-9 * ratio:
         raise motion.error("waypoint_interval", f"must be a whole number of cycles "
@@ -208,9 +209,20 @@ def _motion(root: Section) -> Motion:
 def load_machine(path: str | Path) -> Machine:
     """Read and check a machine file; raises `ConfigError` naming file, line and key."""
     root = load_section(path)
-    machine = Machine(str(path), _geometry(root), _joints(root), _drives(root), _bus(root), _motion(root))
+    joints = _joints(root)
+    machine = Machine(str(path), _geometry(root), joints, _drives(root), _bus(root), _motion(root),
+                      _home(root, joints))
     root.done()
     return machine
+
+
+def _home(root: Section, joints: tuple[Joint, ...]) -> np.ndarray | None:
+    def inside(i: int, value: float) -> str | None:
+        j = joints[i]
+        return None if j.min <= value <= j.max else f"{j.name} at {value:g} m is outside {j.min:g}..{j.max:g} m"
+
+    home = root.vector("home", 3, None, check=inside)
+    return None if home is None else np.array(home)
 
 
 __all__ = ["Machine", "Joint", "Drive", "Bus", "Motion", "JOINT_NAMES", "load_machine", "ConfigError"]

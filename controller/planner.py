@@ -61,11 +61,16 @@ def sample_times(duration: float, step: float) -> np.ndarray:
     return np.minimum(step * np.arange(count + 1), duration)
 
 
-def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None) -> Plan:
-    """Plan the job's path with its strategy (or `strategy`); raises `PlanError`."""
+def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None,
+             time_scale: float = 1.0) -> Plan:
+    """Plan the job's path with its strategy (or `strategy`); raises `PlanError`.
+
+    `time_scale` > 1 runs the whole job that many times slower, s'(t) = s(t / scale):
+    every axis slows down together and the poses along the path stay the same.
+    """
     machine, path = job.machine, job.path
     strategy = strategy or job.strategy
-    law = _time_law(job)
+    law = _time_law(job).scaled(time_scale)
     t = sample_times(law.duration, step or machine.motion.cycle_time)
     s, _, _ = law.sample(t)
     xy = path.point(s)

@@ -82,11 +82,25 @@ class TimeLaw:
 
     starts: np.ndarray              # start time of each move
     moves: tuple[Trajectory, ...]
-    duration: float
+    unscaled_duration: float
+    time_scale: float = 1.0         # > 1: the same law run that many times slower
+
+    def scaled(self, time_scale: float) -> "TimeLaw":
+        """The same law run `time_scale` times slower: s'(t) = s(t / time_scale)."""
+        return TimeLaw(self.starts, self.moves, self.unscaled_duration, self.time_scale * time_scale)
+
+    @property
+    def duration(self) -> float:
+        return self.unscaled_duration * self.time_scale
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s, ds/dt, d2s/dt2) at times t (clamped to [0, duration])."""
-        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+        scale = self.time_scale
+        s, v, a = self._sample_unscaled(np.asarray(t, dtype=float) / scale)
+        return s, v / scale, a / (scale * scale)
+
+    def _sample_unscaled(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = np.clip(t, 0.0, self.unscaled_duration)
         index = np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.moves) - 1)
         out = np.empty((3,) + t.shape)
         flat_t, flat_i = t.ravel(), index.ravel()

@@ -80,7 +80,8 @@ def test_optimal_finds_the_global_minimum_where_kappa_has_several_local_minima(j
 
 def test_optimal_reports_points_whose_optimum_sits_on_a_joint_limit(job_files):
     machine = machine_text(**{"table:    {min": "table:    {min: 0.2, max: 1.0, max_velocity: 1.0, "
-                                                 "max_acceleration: 5.0, max_jerk: 100.0}"})
+                                                 "max_acceleration: 5.0, max_jerk: 100.0}",
+                                 "home:": "home: [0.5, 0.75, 0.75]"})
     job = load_job(job_files(PAPER_JOB_TEXT, machine))
     plan = plan_job(job, "optimal")
     on_min = np.abs(plan.rho[:, 0] - 0.2) < 1e-6
