@@ -23,7 +23,7 @@ bus:
   interface: virtual                  # virtual (in-process, simulated drives) or socketcan
   channel: orthoglide
   bitrate: 1000000
-  load_ceiling: 0.70
+  load_ceiling: 0.80                  # worst case 74.5 % at 1 Mbit/s, 1 ms, 3 drives: see the README
   heartbeat_period: 0.1               # s, produced by each drive
   feedback_timeout_cycles: 5
 

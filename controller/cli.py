@@ -126,6 +126,30 @@ def cmd_setpoints(args) -> int:
     return 0
 
 
+def cmd_check(args) -> int:
+    from .preflight import check_job
+
+    job = _job(args)
+    report = check_job(job, _start_pose(args, job))
+    print(f"{args.job}: machine {job.machine.file}")
+    width = max(len(label) for label, _ in report.facts)
+    for label, value in report.facts:
+        print(f"  {label:<{width}}  {value}")
+    if report.ok:
+        print("OK: the job can run")
+        return 0
+    print(f"NOT OK: {len(report.problems)} problem{'s' if len(report.problems) > 1 else ''}")
+    for problem in report.problems:
+        print(f"  - {problem}")
+    return EXIT_USAGE
+
+
+def cmd_bench(args) -> int:
+    from .scheduler_bench import main as bench_scheduler
+
+    return bench_scheduler(args.options)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="orthoglide", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log what the controller does")
@@ -144,6 +168,17 @@ def build_parser() -> argparse.ArgumentParser:
                            help="joint positions (m) the approach starts from (default: the machine's home)")
     setpoints.add_argument("--out", help="CSV file: t,rho1,rho2,rho3,v1,v2,v3")
     setpoints.set_defaults(run=cmd_setpoints)
+
+    check = commands.add_parser("check", help="the pre-flight report of a job, touching no bus")
+    check.add_argument("job")
+    check.add_argument("--from", dest="start", metavar="R1,R2,R3",
+                       help="joint positions (m) the approach starts from (default: the machine's home)")
+    check.set_defaults(run=cmd_check, strategy=None)
+
+    bench = commands.add_parser("bench", help="benchmarks: bench scheduler [--period S] [--cycles N] [--json]")
+    bench.add_argument("what", choices=("scheduler",))
+    bench.add_argument("options", nargs=argparse.REMAINDER)
+    bench.set_defaults(run=cmd_bench)
 
     compare = commands.add_parser("compare", help="run every strategy on a job; write figures and summary.csv")
     compare.add_argument("job")

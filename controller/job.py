@@ -8,6 +8,7 @@ frame as segments (`line`, `arc`, `circle`) or as G-code (`gcode`), see the READ
 from __future__ import annotations
 
 import difflib
+import os
 import math
 from dataclasses import dataclass
 from pathlib import Path as FilePath
@@ -134,7 +135,7 @@ def load_job(path: str | FilePath) -> Job:
     """Read a job file and the machine file it names; raises `ConfigError` on any mistake."""
     root = load_section(path)
     machine_key = root.string("machine")
-    machine_file = FilePath(path).parent / machine_key
+    machine_file = FilePath(os.path.normpath(FilePath(path).parent / machine_key))
     try:
         machine = load_machine(machine_file)
     except ConfigError as exc:

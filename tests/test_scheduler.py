@@ -1,7 +1,7 @@
 """The cycle clock: absolute deadlines, the missed-cycle policy and the lateness record.
 
 Time is simulated (`FakeTime`) so that every figure is exact; nothing here depends on how
-busy the machine is. Speed is measured by tools/bench_scheduler.py, not asserted.
+busy the machine is. Speed is measured by `orthoglide bench scheduler`, not asserted.
 """
 
 import dataclasses
@@ -187,7 +187,7 @@ def test_realtime_setup_warns_for_each_refusal_and_reports_it(monkeypatch, caplo
 
 
 def test_bench_returns_both_loops_as_one_json_object():
-    from tools.bench_scheduler import bench, format_table
+    from controller.scheduler_bench import bench, format_table
     result = bench(0.001, 20, use_realtime=False)
     decoded = json.loads(json.dumps(result))
     assert decoded["period_s"] == 0.001 and decoded["cycles"] == 20

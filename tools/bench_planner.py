@@ -1,0 +1,44 @@
+#!/usr/bin/env python3
+"""Benchmark: path points planned per second by each strategy, on 10,000 points of the paper circle.
+
+Prints figures; asserts nothing (machines here are shared and noisy). The fixed strategy
+is the baseline in the same run: it does no search at all, only inverse kinematics.
+Usage: tools/bench_planner.py [--points N] [--repeat R]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from controller.job import STRATEGIES, load_job  # noqa: E402
+from controller.planner import plan_job  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=10_000)
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args(argv)
+    job = load_job(ROOT / "config" / "jobs" / "paper-circle.yaml")
+    duration = 10.0
+    step = duration / args.points                 # about `points` samples over the 10 s job
+    print(f"paper circle, {args.points} path points, best of {args.repeat} (one core)")
+    print(f"{'strategy':<11} {'seconds':>9} {'points/s':>12}")
+    for strategy in STRATEGIES:
+        best = float("inf")
+        for _ in range(args.repeat):
+            start = time.perf_counter()
+            plan = plan_job(job, strategy, step=step)
+            best = min(best, time.perf_counter() - start)
+        print(f"{strategy:<11} {best:9.4f} {len(plan.t) / best:12.0f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
