@@ -63,6 +63,7 @@ def write_figures(job: Job, results: list[StrategyResult], out: str | FilePath) 
     import matplotlib.pyplot as plt
 
     out = FilePath(out)
+    style = {"global": dict(ls="--", lw=2)}       # global often lies on optimal: draw it dashed
     planned = [r for r in results if r.plan is not None]
     geometry = job.machine.geometry
     files = []
@@ -80,7 +81,7 @@ def write_figures(job: Job, results: list[StrategyResult], out: str | FilePath) 
     on_table.set(title="path on the table (table frame)", xlabel="x [m]", ylabel="y [m]", aspect="equal")
     for r in planned:
         c = kin.tool_in_fixed_frame(geometry, r.plan.xy, r.plan.rho[:, 0])
-        fixed_frame.plot(c[:, 0], c[:, 1], label=r.strategy)
+        fixed_frame.plot(c[:, 0], c[:, 1], label=r.strategy, **style.get(r.strategy, {}))
     if planned:                                  # the links at the start pose
         rho, start = planned[0].plan.rho[0], planned[0].plan.xy[:1]
         a_point = geometry.slider_a_origin + rho[1] * geometry.slider_a_axis
@@ -97,7 +98,7 @@ def write_figures(job: Job, results: list[StrategyResult], out: str | FilePath) 
     fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for axis, (ax, name) in enumerate(zip(axes, ("rho1 table", "rho2 slider A", "rho3 slider B"))):
         for r in planned:
-            ax.plot(r.plan.t, r.plan.rho[:, axis], label=r.strategy)
+            ax.plot(r.plan.t, r.plan.rho[:, axis], label=r.strategy, **style.get(r.strategy, {}))
         joint = job.machine.joints[axis]
         ax.axhline(joint.min, color="r", ls=":", lw=0.8)
         ax.axhline(joint.max, color="r", ls=":", lw=0.8)
@@ -116,7 +117,7 @@ def write_figures(job: Job, results: list[StrategyResult], out: str | FilePath) 
 
     fig, ax = plt.subplots(figsize=(9, 4))
     for r in planned:
-        ax.semilogy(r.plan.t, r.plan.kappa, label=r.strategy)
+        ax.semilogy(r.plan.t, r.plan.kappa, label=r.strategy, **style.get(r.strategy, {}))
     ax.set(xlabel="t [s]", ylabel="kappa (log)", title="condition number of J along the job")
     ax.legend(fontsize=8)
     save(fig, "kappa.png")

@@ -131,7 +131,9 @@ def _follow(plan: Plan, machine: Machine, follower: _Follower) -> tuple[np.ndarr
             return None
         follower.sample(trajectory, cycle * np.arange(1, last - first + 1),
                         p[first + 1:last + 1], v[first + 1:last + 1], a[first + 1:last + 1])
-        state = target
+        # the next segment starts from where this one really ended (Ruckig may land a few
+        # nanometres off its target; starting from the target would put a step in the stream)
+        state = tuple(trajectory.at_time(duration))
     return p, v, a
 
 

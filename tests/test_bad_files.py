@@ -52,7 +52,7 @@ MACHINE_CASES = [
     ("node id out of range", {"slider_b: {node_id": "slider_b: {node_id: 200, counts_per_meter: 100000000, "
                                                     "following_error: 0.002}"},
      "slider_b: {node_id", "drives.slider_b.node_id", r"must be <= 127, got 200"),
-    ("a drive too few", {"slider_b: {node_id": "# no drive for slider_b"}, "drives:",
+    ("a drive too few", {"slider_b: {node_id": "# no drive for slider_b"}, "drives:  ",
      "drives.slider_b", r"missing key"),
     ("a drive too many", {"slider_b: {node_id": "slider_b: {node_id: 3, counts_per_meter: 100000000, "
                                                 "following_error: 0.002}\n  spindle: {node_id: 4}"},

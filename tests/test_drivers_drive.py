@@ -1,0 +1,256 @@
+"""The controller-side driver against three simulated drives: bring-up, cycles, faults, bring-down.
+
+Real parts only, on python-can's virtual bus (a channel per test): `SimulatedDrives`,
+a `DriveGroup` on the controller's own connection, and a capture connection that
+records every frame, so the CiA 402 start-up sequence can be checked frame by frame.
+"""
+
+import time
+import uuid
+from dataclasses import dataclass
+
+import can
+import numpy as np
+import pytest
+
+from drivers import cia402 as ds
+from drivers import frames
+from drivers.drive import DriveError, DriveGroup, Feedback, csp_configuration
+from drivers.sim_drive import SimulatedDrives
+
+NODES = (1, 2, 3)
+POSITIONS = (1000, -2000, 3_000_000)
+WINDOW = 20_000                 # counts, each drive's following error window
+HEARTBEAT = 0.05                # s: lost after 0.15 s
+
+
+@dataclass
+class Machine:
+    sims: SimulatedDrives
+    group: DriveGroup
+    bus: can.BusABC             # the controller's connection, shared with the group
+    capture: can.BusABC
+
+    def run(self, streams, cycles, start=0, period=0.001):
+        """A minimal 1 kHz CSP loop: RPDOs, SYNC, fault poll, sleep to the next cycle."""
+        feedback, t0 = self.group.feedback, time.perf_counter()
+        for k in range(start, start + cycles):
+            feedback.cycle = k
+            for stream in streams:
+                self.bus.send(stream.frame(k))
+            self.bus.send(self.group.sync)
+            self.group.faults.poll(time.monotonic())
+            pause = t0 + (k - start + 1) * period - time.perf_counter()
+            if pause > 0:
+                time.sleep(pause)
+        return start + cycles - 1
+
+    def settle(self, cycle, nodes=NODES, timeout=1.0):
+        """Wait until the TPDOs of `cycle` from `nodes` are in."""
+        slots = [NODES.index(n) for n in nodes]
+        end = time.monotonic() + timeout
+        while np.any(self.group.feedback.received_cycle[slots] < cycle) and time.monotonic() < end:
+            time.sleep(0.001)
+
+    def frames(self) -> list[tuple[int, bytes]]:
+        seen = []
+        while (msg := self.capture.recv(0.02)) is not None:
+            seen.append((msg.arbitration_id, bytes(msg.data)))
+        return seen
+
+
+@pytest.fixture
+def machine():
+    channel = f"drive-{uuid.uuid4().hex}"
+    capture = can.Bus(interface="virtual", channel=channel)
+    sims = SimulatedDrives("virtual", channel, NODES, positions=POSITIONS).start()
+    bus = can.Bus(interface="virtual", channel=channel)
+    group = DriveGroup(bus, NODES, cycle_time=0.001, heartbeat_period=HEARTBEAT,
+                       following_error_windows=[WINDOW] * 3, timeout=0.3, boot_timeout=0.3).open()
+    yield Machine(sims, group, bus, capture)
+    group.close()
+    bus.shutdown()
+    sims.stop()
+    capture.shutdown()
+    assert sims.failure is None
+
+
+def ramp(start, cycles, slope):
+    return np.asarray(start, np.int64)[None, :] + slope * np.arange(cycles)[:, None]
+
+
+def sdo_downloads(seen, node):
+    """(index, sub-index, value) of the expedited SDO downloads to a node, in order."""
+    writes = []
+    for cob_id, data in seen:
+        if cob_id == frames.SDO_REQUEST + node and data[0] & 0xE0 == 0x20:
+            size = 4 - (data[0] >> 2 & 3)
+            writes.append((int.from_bytes(data[1:3], "little"), data[3],
+                           int.from_bytes(data[4:4 + size], "little")))
+    return writes
+
+
+def position_of(seen, frame, after=0):
+    return seen.index(frame, after)
+
+
+def test_bring_up_cycles_and_bring_down_follow_the_cia402_start_up_sequence(machine):
+    group = machine.group
+    counts = group.bring_up()
+    assert counts.tolist() == list(POSITIONS)
+    targets = ramp(counts, 300, 50).astype(np.int32)
+    last = machine.run(group.streams(targets), 300)
+    machine.settle(last)
+    feedback = group.feedback
+    assert feedback.received_cycle.tolist() == [last] * 3
+    assert [ds.state_of(sw) for sw in feedback.statusword] == ['OPERATION ENABLED'] * 3
+    lag = targets[-1] - feedback.position_actual_value            # one cycle late, then the servo lag
+    assert np.all((lag > 50) & (lag < 200)), lag
+    assert group.faults.poll(time.monotonic()) == 0
+    group.bring_down()
+    seen = machine.frames()
+
+    for i, node in enumerate(NODES):
+        reset = position_of(seen, (frames.NMT, bytes([0x81, node])))
+        boot_up = position_of(seen, (frames.HEARTBEAT + node, b"\x00"), after=reset)
+        start = position_of(seen, (frames.NMT, bytes([0x01, node])))
+        pre_operational = position_of(seen, (frames.NMT, bytes([0x80, node])))
+        assert reset < boot_up < start < pre_operational
+        target = POSITIONS[i] & 0xFFFFFFFF
+        assert sdo_downloads(seen, node) == [
+            (0x1400, 1, 0x80000200 + node), (0x1400, 2, 1), (0x1600, 0, 0),          # RPDO1 remap
+            (0x1600, 1, 0x60400010), (0x1600, 2, 0x607A0020), (0x1600, 0, 2), (0x1400, 1, 0x200 + node),
+            (0x1800, 1, 0xC0000180 + node), (0x1800, 2, 1), (0x1A00, 0, 0),          # TPDO1 remap
+            (0x1A00, 1, 0x60410010), (0x1A00, 2, 0x60640020), (0x1A00, 0, 2), (0x1800, 1, 0x40000180 + node),
+            (0x6060, 0, 8), (0x60C2, 1, 1), (0x60C2, 2, 0xFD), (0x6065, 0, WINDOW), (0x1017, 0, 50),
+            (0x607A, 0, target),                                                       # hold the actual position
+            (0x6040, 0, 0x06), (0x6040, 0, 0x07), (0x6040, 0, 0x0F),                   # to OPERATION ENABLED
+            (0x6040, 0, 0x00)]                                                         # bring-down
+        requests = [k for k, (cob_id, _) in enumerate(seen) if cob_id == frames.SDO_REQUEST + node]
+        configured, enabling = requests[0], max(k for k in requests if k < start)
+        assert boot_up < configured < enabling < start            # configured in pre-operational
+        rpdos = [k for k, (cob_id, _) in enumerate(seen) if cob_id == frames.RPDO1 + node]
+        assert len(rpdos) == 300 and start < rpdos[0] and rpdos[-1] < pre_operational
+        assert seen[rpdos[0]][1] == frames.encode_rpdo1(0x0F, POSITIONS[i])
+        assert sum(cob_id == frames.TPDO1 + node for cob_id, _ in seen) == 300
+    assert sum(cob_id == frames.SYNC for cob_id, _ in seen) == 300
+    assert {d.state for d in machine.sims.drives.values()} == {'SWITCH ON DISABLED'}
+    assert {d.nmt_state for d in machine.sims.drives.values()} == {ds.NMT_PRE_OPERATIONAL}
+
+
+def test_enable_resets_a_fault_whose_cause_is_gone(machine):
+    counts = machine.group.bring_up()
+    machine.sims.inject(2, 'drive_fault')
+    machine.sims.recover(2)
+    drive = machine.group.drives[1]
+    assert drive.state() == 'FAULT'
+    drive.enable(int(counts[1]))
+    assert drive.state() == 'OPERATION ENABLED'
+
+
+def test_bring_up_fails_naming_the_drive_and_its_state_when_a_fault_persists(machine):
+    machine.sims.inject(3, 'drive_fault')
+    with pytest.raises(DriveError) as failed:
+        machine.group.bring_up()
+    assert (failed.value.node_id, failed.value.state) == (3, 'FAULT')
+    assert "drive 3 (FAULT)" in str(failed.value) and "0x2310" in str(failed.value)
+    assert machine.group.drives[1].state() == 'SWITCH ON DISABLED'      # the others brought down
+    assert machine.sims.drives[2].nmt_state == ds.NMT_PRE_OPERATIONAL   # (SDO answered: NMT done)
+
+
+def test_bring_up_fails_naming_a_drive_that_never_boots(machine):
+    machine.sims.inject(2, 'silent')
+    with pytest.raises(DriveError, match="drive 2 .*boot-up"):
+        machine.group.bring_up()
+
+
+def test_quick_stop_then_bring_down(machine):
+    machine.group.bring_up()
+    machine.group.quick_stop()
+    assert [d.state() for d in machine.group.drives] == ['QUICK STOP ACTIVE'] * 3
+    machine.group.bring_down()
+    assert [d.state() for d in machine.group.drives] == ['SWITCH ON DISABLED'] * 3
+
+
+def test_injected_following_error_reaches_the_controller_as_emcy_0x8611(machine):
+    group = machine.group
+    counts = group.bring_up()
+    machine.sims.inject(1, 'following_error')
+    machine.run(group.streams(ramp(counts, 60, 1000)), 60)           # 20 cycles to leave the window
+    time.sleep(0.02)
+    assert group.faults.poll(time.monotonic()) >= 1
+    first = group.faults.first
+    assert (first.node_id, first.source, first.code) == (1, 'emcy', 0x8611)
+    assert set(group.faults.first_by_node) == {1}
+    assert group.feedback.statusword[0] & ds.SW_FAULT
+    assert group.feedback.position_actual_value[0] == POSITIONS[0]   # it never moved
+
+
+def test_injected_drive_fault_reaches_the_controller_as_its_emcy(machine):
+    group = machine.group
+    counts = group.bring_up()
+    streams = group.streams(ramp(counts, 100, 10))
+    machine.run(streams, 50)
+    assert group.faults.poll(time.monotonic()) == 0
+    machine.sims.inject(2, 'drive_fault')
+    last = machine.run(streams, 50, start=50)
+    machine.settle(last)
+    assert group.faults.poll(time.monotonic()) == 1
+    assert (group.faults.first.node_id, group.faults.first.code, group.faults.first.register) == (2, 0x2310, 0x03)
+    assert ds.state_of(int(group.feedback.statusword[1])) == 'FAULT'
+
+
+def test_lost_heartbeat_is_a_fault_after_three_periods_while_pdos_continue(machine):
+    group = machine.group
+    counts = group.bring_up()
+    machine.sims.inject(3, 'lost_heartbeat')
+    last = machine.run(group.streams(ramp(counts, 300, 10)), 300)
+    machine.settle(last)
+    faults = [(f.node_id, f.source, f.code) for f in group.faults.log]
+    assert faults == [(3, 'heartbeat', 0x8130)]
+    assert group.feedback.received_cycle.tolist() == [last] * 3
+
+
+def test_silent_drive_stops_its_feedback_and_its_heartbeat(machine):
+    group = machine.group
+    counts = group.bring_up()
+    streams = group.streams(ramp(counts, 300, 10))
+    machine.run(streams, 20)
+    machine.settle(19)
+    machine.sims.inject(1, 'silent')
+    last = machine.run(streams, 280, start=20)
+    machine.settle(last, nodes=(2, 3))
+    received = group.feedback.received_cycle.tolist()
+    assert received[0] <= 20 and received[1:] == [last, last]
+    assert [(f.node_id, f.source) for f in group.faults.log] == [(1, 'heartbeat')]
+
+
+def test_a_drive_leaving_nmt_operational_is_a_fault(machine):
+    machine.group.bring_up()
+    machine.bus.send(frames.message(frames.NMT, frames.encode_nmt(ds.NMT_ENTER_PRE_OPERATIONAL, 2)))
+    end = time.monotonic() + 1.0
+    while machine.group.faults.poll(time.monotonic()) == 0 and time.monotonic() < end:
+        time.sleep(0.005)
+    first = machine.group.faults.first
+    assert (first.node_id, first.source, first.code) == (2, 'nmt', 0x8100)
+
+
+def test_feedback_copies_each_tpdo_into_its_drives_slot_stamped_with_the_cycle():
+    feedback = Feedback([5, 7])
+    feedback.cycle = 41
+    feedback.on_message_received(frames.message(frames.TPDO1 + 7, frames.encode_tpdo1(0x1237, -123)))
+    feedback.cycle = 42
+    feedback.on_message_received(frames.message(frames.TPDO1 + 5, frames.encode_tpdo1(0x0240, 2**31 - 1)))
+    feedback.on_message_received(frames.message(frames.TPDO1 + 6, frames.encode_tpdo1(1, 1)))   # not ours
+    feedback.on_message_received(frames.message(frames.TPDO1 + 7, b"\x01\x02"))                # too short
+    assert feedback.statusword.tolist() == [0x0240, 0x1237]
+    assert feedback.position_actual_value.tolist() == [2**31 - 1, -123]
+    assert feedback.received_cycle.tolist() == [42, 41]
+    assert feedback.malformed == 1
+
+
+@pytest.mark.parametrize("cycle_time, heartbeat, window", [
+    (0.00123456, 0.1, 1000), (0.001, 0.0, 1000), (0.001, 70.0, 1000), (0.001, 0.1, -1), (0.001, 0.1, 2**32)])
+def test_csp_configuration_refuses_what_the_objects_cannot_carry(cycle_time, heartbeat, window):
+    with pytest.raises(ValueError):
+        csp_configuration(1, cycle_time, heartbeat, window)
