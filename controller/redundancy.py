@@ -181,27 +181,36 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     values = grid[None, :, None] + e_values[None, None, :] * grid_step / 6
     cost, _ = admissible_kappa(machine, xy[:, None, None, :], np.broadcast_to(values, (knots + 1, n, 2 * a + 1)))
 
-    rows = np.arange(n)[:, None]
+    # the gathers of every transition "d_k = d_{k+1} - e" are the same at every knot:
+    # flat indices into the (n, 2w+1) state table, rows of the cost table, and +inf
+    # where the predecessor would leave the grid or the velocity bound
+    width = 2 * w + 1
+    src_rows = np.arange(n)[:, None] - d_values[None, :]          # i_k = i_{k+1} - d_{k+1}
+    rows = np.clip(src_rows, 0, n - 1)
+    gathers = []
+    for e in e_values:
+        src_d = d_values - e
+        ok = (src_rows >= 0) & (src_rows < n) & (np.abs(src_d) <= w)[None, :]
+        flat = rows * width + np.clip(src_d + w, 0, width - 1)[None, :]
+        gathers.append((int(e), flat, np.where(ok, 0.0, np.inf)))
 
     def solve(combine, allowed: float):
         """Forward DP; returns the best total and the chosen control-point indices."""
         c = np.where(cost <= allowed, cost, np.inf)
-        total = np.full((n, 2 * w + 1), np.inf)
+        total = np.full((n, width), np.inf)
         total[start, w] = c[0, start, a]                # c_0 = c_1 = start: d_1 = 0
         back = []
+        candidate = np.empty((n, width))
         for k in range(1, knots):                       # choose c_{k+1}: cost at knot k
-            new = np.full_like(total, np.inf)
-            arg = np.zeros(total.shape, dtype=np.int16)
-            for e in e_values:                          # d_{k+1} = d_k + e; columns are d_{k+1}
-                src_rows = rows - d_values[None, :]     # i_k = i_{k+1} - d_{k+1}
-                src = np.clip(src_rows, 0, n - 1)
-                src_d = np.clip(d_values - e + w, 0, 2 * w)   # column of d_k
-                prev = total[src, src_d[None, :]]
-                ok_prev = (src_rows >= 0) & (src_rows < n) & (np.abs(d_values - e) <= w)[None, :]
-                candidate = np.where(ok_prev, combine(prev, c[k, src, e + a]), np.inf)
+            flat_total = total.ravel()
+            new = np.full((n, width), np.inf)
+            arg = np.zeros((n, width), dtype=np.int16)
+            for e, flat, penalty in gathers:            # d_{k+1} = d_k + e
+                combine(np.take(flat_total, flat), np.take(c[k, :, e + a], rows), out=candidate)
+                candidate += penalty
                 better = candidate < new
-                new = np.where(better, candidate, new)
-                arg = np.where(better, e, arg)
+                np.copyto(new, candidate, where=better)
+                np.putmask(arg, better, e)
             total = new
             back.append(arg)
         # the last transitions must come to rest: d_M = d_{M+1} = 0, cost at knot M with e = 0
@@ -212,9 +221,7 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
         i, d = end, 0
         for arg in reversed(back):                      # walk back from (i_k, d_k)
             e = int(arg[i, d + w])
-            d_prev = d - e
-            i = i - d
-            d = d_prev
+            i, d = i - d, d - e
             indices.append(i)
         return best, indices
 

@@ -61,8 +61,8 @@ def test_command_of_follows_the_controlword_bit_table(controlword, command):
 def test_fault_reset_acts_on_the_rising_edge_of_bit_7_only():
     assert ds.command_of(0x0080, previous=0x0000) == ds.CW_FAULT_RESET
     assert ds.command_of(0x008F, previous=0x000F) == ds.CW_FAULT_RESET
-    assert ds.command_of(0x0080, previous=0x0080) is None        # held high: nothing
-    assert ds.command_of(0x008F, previous=0x0080) is None
+    for low_bits in (0x00, 0x02, 0x06, 0x07, 0x0F):              # held high: no command at all
+        assert ds.command_of(0x0080 | low_bits, previous=0x0080) is None
 
 
 def _walk(state, path, target):

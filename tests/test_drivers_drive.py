@@ -146,6 +146,7 @@ def test_enable_resets_a_fault_whose_cause_is_gone(machine):
     assert drive.state() == 'FAULT'
     drive.enable(int(counts[1]))
     assert drive.state() == 'OPERATION ENABLED'
+    assert [f.code for f in machine.group.faults.log] == [0x2310]     # not the error reset 0x0000
 
 
 def test_bring_up_fails_naming_the_drive_and_its_state_when_a_fault_persists(machine):
