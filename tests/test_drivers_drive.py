@@ -15,7 +15,8 @@ import pytest
 
 from drivers import cia402 as ds
 from drivers import frames
-from drivers.drive import DriveError, DriveGroup, Feedback, csp_configuration
+from drivers.drive import DriveError, DriveGroup, csp_configuration
+from drivers.feedback import Feedback
 from drivers.sim_drive import SimulatedDrives
 
 NODES = (1, 2, 3)

@@ -1,0 +1,132 @@
+"""The bytes on the wire: CiA 301 COB-IDs and the payloads of the frames the CSP loop uses.
+
+This module owns the layout of every frame the drive layer builds or reads by hand
+(NMT, SYNC, heartbeat, EMCY, RPDO1, TPDO1), so that the controller side, the simulated
+drive and the tests encode them one way. SDO frames are left to python-canopen.
+
+RPDO1 is controlword (0x6040, u16) + target position (0x607A, i32), TPDO1 is statusword
+(0x6041, u16) + position actual value (0x6064, i32): 6 bytes each, little-endian. The
+numpy dtypes below are those layouts, so a whole job's RPDOs are encoded in one
+vectorised step before it starts and a TPDO is decoded by copying its 6 bytes into a
+record array.
+
+Hot path: `Rpdo1Stream.frame(cycle)` points one reusable `can.Message` at that cycle's
+6 bytes of a prebuilt buffer; the loop only calls `bus.send(...)` on it. Messages carry
+`bytes`, not `bytearray`: python-can's virtual bus deep-copies each message for each
+receiver, and copying `bytes` is free where a `bytearray` costs about 2.5 us more.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Final
+
+import can
+import numpy as np
+
+# ---------------------------------------------------------------- COB-IDs (CiA 301 pre-defined set)
+NMT: Final = 0x000
+SYNC: Final = 0x080
+EMCY: Final = 0x080          # + node id
+TPDO1: Final = 0x180         # + node id
+RPDO1: Final = 0x200         # + node id
+SDO_RESPONSE: Final = 0x580  # + node id, server to client
+SDO_REQUEST: Final = 0x600   # + node id, client to server
+HEARTBEAT: Final = 0x700     # + node id
+
+# ---------------------------------------------------------------- payload layouts
+RPDO1_DTYPE: Final = np.dtype([("controlword", "<u2"), ("target_position", "<i4")])
+TPDO1_DTYPE: Final = np.dtype([("statusword", "<u2"), ("position_actual_value", "<i4")])
+PDO1_BYTES: Final = 6
+_PDO1: Final = struct.Struct("<Hi")
+_EMCY: Final = struct.Struct("<HB5s")    # error code, error register, manufacturer data
+
+INT32: Final = np.iinfo(np.int32)
+
+
+def encode_rpdo1(controlword: int, target_position: int) -> bytes:
+    """RPDO1 payload: controlword u16 + target position i32."""
+    return _PDO1.pack(controlword, target_position)
+
+
+def decode_rpdo1(data: bytes) -> tuple[int, int]:
+    """(controlword, target position) of an RPDO1 payload."""
+    return _PDO1.unpack(data)
+
+
+def encode_tpdo1(statusword: int, position_actual_value: int) -> bytes:
+    """TPDO1 payload: statusword u16 + position actual value i32."""
+    return _PDO1.pack(statusword, position_actual_value)
+
+
+def decode_tpdo1(data: bytes) -> tuple[int, int]:
+    """(statusword, position actual value) of a TPDO1 payload."""
+    return _PDO1.unpack(data)
+
+
+def encode_rpdo1_array(controlword: int, target_positions: np.ndarray) -> bytes:
+    """The RPDO1 payloads of N cycles at once: 6 * N bytes, cycle k at [6k, 6k + 6)."""
+    targets = np.asarray(target_positions)
+    if targets.ndim != 1 or targets.dtype.kind not in "iu":
+        raise TypeError(f"target positions must be a 1-D integer array, got {targets.dtype} "
+                        f"of shape {targets.shape}")
+    if targets.size and (targets.min() < INT32.min or targets.max() > INT32.max):
+        raise ValueError("target positions outside int32")
+    if not 0 <= controlword <= 0xFFFF:
+        raise ValueError(f"controlword must be u16, got {controlword!r}")
+    payloads = np.empty(targets.shape, RPDO1_DTYPE)
+    payloads["controlword"] = controlword
+    payloads["target_position"] = targets
+    return payloads.tobytes()
+
+
+def encode_nmt(command: int, node_id: int) -> bytes:
+    """NMT node control: command specifier, node id (0 = all nodes)."""
+    return bytes((command, node_id))
+
+
+def encode_heartbeat(nmt_state: int) -> bytes:
+    """Heartbeat (and boot-up, state 0) payload: the NMT state."""
+    return bytes((nmt_state,))
+
+
+def encode_emcy(error_code: int, error_register: int) -> bytes:
+    """EMCY payload: error code u16, error register u8, 5 bytes of zeros."""
+    return _EMCY.pack(error_code, error_register, b"")
+
+
+def decode_emcy(data: bytes) -> tuple[int, int]:
+    """(error code, error register) of an EMCY payload."""
+    code, register, _ = _EMCY.unpack(data)
+    return code, register
+
+
+def message(cob_id: int, data: bytes = b"") -> can.Message:
+    """A standard-identifier data frame whose data stays `bytes` (cheap to copy)."""
+    msg = can.Message(arbitration_id=cob_id, is_extended_id=False, dlc=len(data))
+    msg.data = bytes(data)
+    return msg
+
+
+def sync_message() -> can.Message:
+    """The SYNC frame (no counter: 0x1019 absent), to send as it is every cycle."""
+    return message(SYNC)
+
+
+class Rpdo1Stream:
+    """The RPDO1 frames of one node for a whole job, encoded before the job starts."""
+
+    def __init__(self, node_id: int, target_positions: np.ndarray, controlword: int):
+        """Encode target_positions (N,) counts with one controlword for every cycle."""
+        self.node_id = node_id
+        self.payload = encode_rpdo1_array(controlword, target_positions)
+        self.cycles = len(self.payload) // PDO1_BYTES
+        self.message = message(RPDO1 + node_id, bytes(PDO1_BYTES))
+
+    def frame(self, cycle: int) -> can.Message:
+        """The reusable message, now carrying `cycle`'s payload: pass it to bus.send."""
+        if not 0 <= cycle < self.cycles:
+            raise IndexError(f"cycle {cycle} outside the stream's 0..{self.cycles - 1}")
+        start = PDO1_BYTES * cycle
+        self.message.data = self.payload[start:start + PDO1_BYTES]
+        return self.message
