@@ -25,7 +25,7 @@ bus:
   bitrate: 1000000
   load_ceiling: 0.80                  # worst case 74.5 % at 1 Mbit/s, 1 ms, 3 drives: see the README
   heartbeat_period: 0.1               # s, produced by each drive
-  feedback_timeout_cycles: 5
+  feedback_timeout_cycles: 100         # cycles without a TPDO before the job stops (see README)
 
 motion:
   cycle_time: 0.001                   # s, the CSP bus cycle

@@ -151,6 +151,68 @@ def cmd_bench(args) -> int:
     return bench_scheduler(args.options)
 
 
+def cmd_run(args) -> int:
+    from datetime import datetime
+
+    from .run import RunFailed, RunRefused, run_job
+
+    job = _job(args)
+    bus = job.machine.bus
+    interface = args.bus or bus.interface
+    channel = args.channel or (bus.channel if interface == bus.interface else "vcan0")
+    log_dir = Path(args.log) if args.log else Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    cycle = job.machine.motion.cycle_time
+    tty = sys.stderr.isatty()
+    last = [0.0]
+
+    def progress(i, total, worst, late, missed):
+        t = i * cycle
+        if tty or t - last[0] >= 1.0 - 1e-9:
+            last[0] = t
+            line = (f"t {t:7.3f} s  cycle {i:6d}/{total}  worst following error "
+                    f"{1e3 * worst.max():.3f} mm  late {late}  missed {missed}")
+            print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+
+    print(f"{args.job}: {interface} bus '{channel}', log in {log_dir}", file=sys.stderr)
+    try:
+        result = run_job(job, interface=interface, channel=channel, log_dir=log_dir, progress=progress,
+                         realtime=not args.no_realtime)
+    except RunRefused as exc:
+        raise UserError(f"{args.job}: refused: {exc}") from None
+    except RunFailed as exc:
+        if tty:
+            print(file=sys.stderr)
+        print(f"error: {args.job}: {exc}; all drives stopped; log in {log_dir}", file=sys.stderr)
+        return 1
+    if tty:
+        print(file=sys.stderr)
+    loop = result.loop
+    timing = loop.timing
+    print(f"{loop.outcome}: {loop.reason}")
+    print(f"cycles {loop.cycles} of {cycle * 1e3:g} ms, late {timing.late}, missed {timing.missed}, "
+          f"lateness p50 {timing.p50_us:.1f} us p99 {timing.p99_us:.1f} us max {timing.max_us:.1f} us")
+    print("worst following error: " + ", ".join(f"{j.name} {1e3 * e:.3f} mm"
+                                                 for j, e in zip(job.machine.joints, loop.worst_following_error)))
+    print(f"log: {result.log_dir}")
+    return 130 if loop.outcome == "stopped" else 0
+
+
+def cmd_sim_drives(args) -> int:
+    from drivers.sim_drive import serve
+
+    from .machine import load_machine
+    from .run import home_counts_of
+
+    machine = load_machine(args.machine)
+    nodes = [int(n) for n in args.nodes.split(",")] if args.nodes else [d.node_id for d in machine.drives]
+    known = {d.node_id: i for i, d in enumerate(machine.drives)}
+    positions = home_counts_of(machine)
+    for node in nodes:
+        if node not in known:
+            raise UserError(f"--nodes: node {node} is not one of the machine's drives {sorted(known)}")
+    return serve(args.bus, args.channel, nodes, positions=[positions[known[n]] for n in nodes])
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="orthoglide", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log what the controller does")
@@ -181,6 +243,22 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("options", nargs=argparse.REMAINDER)
     bench.set_defaults(run=cmd_bench)
 
+    run = commands.add_parser("run", help="run a job on the drives (default: virtual bus, simulated drives)")
+    run.add_argument("job")
+    run.add_argument("--bus", choices=("virtual", "socketcan"), help="override the machine file's bus")
+    run.add_argument("--channel", help="bus channel, e.g. vcan0 or can0")
+    run.add_argument("--log", help="run log directory (default runs/DATE-TIME)")
+    run.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO and locked memory")
+    run.set_defaults(run=cmd_run)
+
+    sim = commands.add_parser("sim-drives", help="simulated CiA 402 drives on a bus, until Ctrl-C")
+    sim.add_argument("--bus", default="socketcan", choices=("virtual", "socketcan"))
+    sim.add_argument("--channel", default="vcan0")
+    sim.add_argument("--nodes", help="node ids, e.g. 1,2,3 (default: the machine's drives)")
+    sim.add_argument("--machine", default=str(Path(__file__).resolve().parent.parent / "config" / "machine.yaml"),
+                     help="machine file for node ids and power-on positions")
+    sim.set_defaults(run=cmd_sim_drives)
+
     compare = commands.add_parser("compare", help="run every strategy on a job; write figures and summary.csv")
     compare.add_argument("job")
     compare.add_argument("--out", required=True, help="directory for the figures and summary.csv")
@@ -190,8 +268,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    console = logging.StreamHandler()
+    console.setLevel(logging.INFO if args.verbose else logging.WARNING)
+    console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=console.level, handlers=[console])
     np.seterr(all="ignore")
     try:
         return args.run(args)

@@ -189,6 +189,21 @@ class CycleClock:
         return self._epoch_ns
 
     @property
+    def cycles(self) -> int:
+        """Releases so far (grid cycles minus the skipped ones)."""
+        return self._cycles
+
+    @property
+    def late(self) -> int:
+        """Releases later than the late threshold so far (cheap: for progress displays)."""
+        return self._late
+
+    @property
+    def missed(self) -> int:
+        """Deadlines skipped so far."""
+        return self._missed
+
+    @property
     def index(self) -> int:
         """Grid index of the last release (-1 before the first)."""
         return self._index

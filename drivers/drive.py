@@ -17,9 +17,9 @@ and the SYNC straight through python-can. Sketch (`bus` is the bus given to the 
 
     counts = group.bring_up()                     # actual positions; the first targets
     streams = group.streams(targets)              # (N, drives) int32, before the job
+    group.feedback.reset()                        # TPDO k answers SYNC k
     for k in range(N):
         ...wait for the cycle's start...
-        group.feedback.cycle = k                  # TPDOs from now on are stamped k
         for stream in streams:
             bus.send(stream.frame(k))
         bus.send(group.sync)
@@ -265,11 +265,11 @@ class DriveGroup:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def bring_up(self) -> np.ndarray:
-        """Reset, configure, start and enable every drive; their actual positions (counts).
+    def configure(self) -> np.ndarray:
+        """Reset and configure every drive for CSP; their actual positions (counts), by SDO.
 
-        The positions are each drive's held target: the loop's first targets must be
-        them. On failure the drives are brought down again and the DriveError raised.
+        Nothing is enabled yet: the caller validates its whole job from these positions
+        before `enable`. On failure the drives are left disabled and the DriveError raised.
         """
         try:
             for drive in self.drives:
@@ -278,7 +278,18 @@ class DriveGroup:
                 drive.wait_for_boot()
             for drive in self.drives:
                 drive.configure()
-            positions = np.array([drive.position() for drive in self.drives], np.int32)
+            return np.array([drive.position() for drive in self.drives], np.int32)
+        except DriveError:
+            self._each(Cia402Drive.enter_pre_operational, quiet=True)
+            raise
+
+    def enable(self, positions: np.ndarray) -> None:
+        """Start every drive (NMT operational) and enable it holding `positions` (counts).
+
+        The loop's first targets must be these positions. On failure the drives are
+        brought down again and the DriveError raised.
+        """
+        try:
             for drive in self.drives:
                 drive.start()
             for drive, position in zip(self.drives, positions):
@@ -288,7 +299,12 @@ class DriveGroup:
             raise
         self.feedback.position_actual_value[:] = positions
         self.faults.arm()
-        logger.info("drives %s enabled at %s counts", self.node_ids, positions.tolist())
+        logger.info("drives %s enabled at %s counts", self.node_ids, np.asarray(positions).tolist())
+
+    def bring_up(self) -> np.ndarray:
+        """`configure` then `enable` at the actual positions, which it returns (counts)."""
+        positions = self.configure()
+        self.enable(positions)
         return positions
 
     def bring_down(self) -> None:

@@ -120,9 +120,12 @@ class Faults:
 class Feedback(can.Listener):
     """Every drive's TPDO1, decoded by the bus thread into preallocated arrays.
 
-    `statusword`, `position_actual_value` (counts) and `received_cycle` (the value of
-    `cycle`, which the loop sets before each SYNC, when that drive's TPDO1 last came;
-    -1 before the first) are (drives,) arrays in the group's node order.
+    `statusword`, `position_actual_value` (counts) and `received_cycle` are (drives,)
+    arrays in the group's node order. A drive answers every SYNC with one TPDO1
+    (transmission type 1), so the n-th TPDO1 of a drive answers the n-th SYNC:
+    `received_cycle` counts them (-1 before the first, 0 for the answer to the first
+    SYNC after `reset`). Counting, rather than stamping each frame with the cycle it
+    arrived in, keeps feedback matched to its SYNC however late the bus thread runs.
     """
 
     def __init__(self, node_ids: Sequence[int]):
@@ -130,8 +133,8 @@ class Feedback(can.Listener):
         self.statusword = self.records["statusword"]
         self.position_actual_value = self.records["position_actual_value"]
         self.received_cycle = np.full(len(node_ids), -1, np.int64)
-        self.cycle = 0
         self.malformed = 0            # TPDO1s of the wrong length, dropped
+        self._lock = threading.Lock()
         self._bytes = memoryview(self.records.view(np.uint8))
         self._slots = {frames.TPDO1 + node_id: (i, slice(frames.PDO1_BYTES * i, frames.PDO1_BYTES * (i + 1)))
                        for i, node_id in enumerate(node_ids)}
@@ -144,5 +147,22 @@ class Feedback(can.Listener):
             self.malformed += 1
             return
         index, where = slot
-        self._bytes[where] = msg.data
-        self.received_cycle[index] = self.cycle
+        with self._lock:
+            self._bytes[where] = msg.data
+            self.received_cycle[index] += 1
+
+    def reset(self) -> None:
+        """Count SYNCs from here: call before the first SYNC of a loop."""
+        with self._lock:
+            self.received_cycle[:] = -1
+
+    def snapshot(self, received: np.ndarray, statusword: np.ndarray, position: np.ndarray) -> None:
+        """Copy the three arrays at one instant into the caller's (no allocation).
+
+        A frame decoded between reading the count and the position would pair a
+        position with the wrong SYNC: the copy and the decoding share a lock.
+        """
+        with self._lock:
+            np.copyto(received, self.received_cycle)
+            np.copyto(statusword, self.statusword)
+            np.copyto(position, self.position_actual_value)

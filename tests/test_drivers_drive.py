@@ -36,7 +36,6 @@ class Machine:
         """A minimal 1 kHz CSP loop: RPDOs, SYNC, fault poll, sleep to the next cycle."""
         feedback, t0 = self.group.feedback, time.perf_counter()
         for k in range(start, start + cycles):
-            feedback.cycle = k
             for stream in streams:
                 self.bus.send(stream.frame(k))
             self.bus.send(self.group.sync)
@@ -237,17 +236,18 @@ def test_a_drive_leaving_nmt_operational_is_a_fault(machine):
     assert (first.node_id, first.source, first.code) == (2, 'nmt', 0x8100)
 
 
-def test_feedback_copies_each_tpdo_into_its_drives_slot_stamped_with_the_cycle():
+def test_feedback_copies_each_tpdo_into_its_drives_slot_and_counts_the_syncs_answered():
     feedback = Feedback([5, 7])
-    feedback.cycle = 41
+    feedback.on_message_received(frames.message(frames.TPDO1 + 7, frames.encode_tpdo1(0x1237, -124)))
     feedback.on_message_received(frames.message(frames.TPDO1 + 7, frames.encode_tpdo1(0x1237, -123)))
-    feedback.cycle = 42
     feedback.on_message_received(frames.message(frames.TPDO1 + 5, frames.encode_tpdo1(0x0240, 2**31 - 1)))
     feedback.on_message_received(frames.message(frames.TPDO1 + 6, frames.encode_tpdo1(1, 1)))   # not ours
     feedback.on_message_received(frames.message(frames.TPDO1 + 7, b"\x01\x02"))                # too short
     assert feedback.statusword.tolist() == [0x0240, 0x1237]
     assert feedback.position_actual_value.tolist() == [2**31 - 1, -123]
-    assert feedback.received_cycle.tolist() == [42, 41]
+    assert feedback.received_cycle.tolist() == [0, 1]
+    feedback.reset()
+    assert feedback.received_cycle.tolist() == [-1, -1]
     assert feedback.malformed == 1
 
 

@@ -1,0 +1,125 @@
+"""The run log directory: every frame on the bus, the setpoints, the feedback and a summary.
+
+It exists so that a run can be examined afterwards, also (above all) one that failed:
+the capture and the feedback are flushed to disk while the job runs, from a writer
+thread that reads what the cyclic loop recorded, so the loop itself does no I/O, and
+`close` (always reached through `finally`) writes whatever is left and the summary.
+
+Files:
+  bus.log        every frame, candump's log format (`(time) channel id#data`), via
+                 python-can's CanutilsLogWriter on a second connection to the bus;
+  setpoints.csv  the validated stream: t, rho1..3 (m) and the targets in counts;
+  feedback.csv   one row per released cycle (one SYNC each), in order: its grid cycle and
+                 lateness, what was sent and what came back;
+  events.log     the controller's log messages for this run;
+  summary.json   the outcome and the figures of the run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+FEEDBACK_COLUMNS = ("grid_cycle", "lateness_us", "sent1", "sent2", "sent3", "status1", "status2", "status3",
+                    "actual1", "actual2", "actual3", "following_error1", "following_error2", "following_error3")
+FLUSH_PERIOD = 0.2            # s between writes of the writer thread
+
+
+class BusCapture(can.CanutilsLogWriter):
+    """candump-format capture that flushes at most `FLUSH_PERIOD` after each frame."""
+
+    def __init__(self, path: Path, channel: str):
+        super().__init__(str(path), channel=channel)
+        self._flushed = time.monotonic()
+
+    def on_message_received(self, msg: can.Message) -> None:
+        super().on_message_received(msg)
+        now = time.monotonic()
+        if now - self._flushed > FLUSH_PERIOD:
+            self.file.flush()
+            self._flushed = now
+
+
+class RunLog:
+    """One run's directory; `records` is filled by the cyclic loop, drained by a thread."""
+
+    def __init__(self, directory: str | Path, capacity: int):
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.records = np.zeros((capacity, len(FEEDBACK_COLUMNS)))
+        self.done = 0                       # rows [0, done) are complete; set by the loop
+        self._written = 0
+        self._feedback = open(self.directory / "feedback.csv", "w")
+        self._feedback.write(",".join(FEEDBACK_COLUMNS) + "\n")
+        self._stop = threading.Event()
+        self._writer = threading.Thread(target=self._drain_forever, name="runlog", daemon=True)
+        self._events = logging.FileHandler(self.directory / "events.log")
+        self._events.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        logging.getLogger().addHandler(self._events)
+        if logging.getLogger().level > logging.INFO:
+            logging.getLogger().setLevel(logging.INFO)
+        self._capture: tuple[can.BusABC, can.Notifier, BusCapture] | None = None
+
+    def start_capture(self, interface: str, channel: str) -> None:
+        """Capture every frame on the bus from a connection of its own."""
+        bus = can.Bus(interface=interface, channel=channel)
+        writer = BusCapture(self.directory / "bus.log", channel)
+        self._capture = (bus, can.Notifier(bus, [writer], timeout=0.05), writer)
+
+    def write_setpoints(self, t: np.ndarray, position: np.ndarray, counts: np.ndarray) -> None:
+        with open(self.directory / "setpoints.csv", "w") as f:
+            f.write("t,rho1,rho2,rho3,counts1,counts2,counts3\n")
+            np.savetxt(f, np.column_stack([t, position, counts]), delimiter=",",
+                       fmt=["%.6f"] + ["%.12g"] * 3 + ["%d"] * 3)
+
+    def start(self) -> None:
+        self._writer.start()
+
+    def _drain(self) -> None:
+        done = self.done
+        if done > self._written:
+            rows = self.records[self._written:done]
+            np.savetxt(self._feedback, rows, delimiter=",",
+                       fmt=["%.0f", "%.1f"] + ["%.0f"] * 9 + ["%.9f"] * 3)
+            self._feedback.flush()
+            self._written = done
+
+    def _drain_forever(self) -> None:
+        while not self._stop.wait(FLUSH_PERIOD):
+            self._drain()
+
+    def close(self, summary: dict) -> None:
+        """Write what is left, the summary, and stop capturing; safe to call once, always."""
+        self._stop.set()
+        if self._writer.is_alive():
+            self._writer.join()
+        self._drain()
+        self._feedback.close()
+        if self._capture is not None:
+            bus, notifier, writer = self._capture
+            time.sleep(0.05)                # the last frames on their way to the capture
+            notifier.stop()
+            writer.stop()
+            bus.shutdown()
+        with open(self.directory / "summary.json", "w") as f:
+            json.dump(summary, f, indent=2, default=_plain)
+            f.write("\n")
+        logging.getLogger().removeHandler(self._events)
+        self._events.close()
+
+
+def _plain(value):
+    """JSON for numpy values and dataclasses in the summary."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if hasattr(value, "__dataclass_fields__"):
+        return {k: getattr(value, k) for k in value.__dataclass_fields__}
+    return str(value)

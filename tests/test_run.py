@@ -1,0 +1,137 @@
+"""`orthoglide run` on python-can's virtual bus with three simulated drives, checked on the frames."""
+
+import json
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+
+from controller.cli import main
+from controller.job import load_job
+from controller.run import RunFailed, home_counts_of, run_job
+from controller.setpoints import controlled_stop
+from drivers.sim_drive import SimulatedDrives
+
+from conftest import PAPER_JOB
+from runcheck import (check_feedback_followed, check_startup_sequence, check_targets_are_the_validated_setpoints,
+                      read_feedback, read_frames, rpdo_targets)
+
+SHORT_JOB = """machine: machine.yaml
+strategy: optimal
+path:
+  - circle: {centre: [0.1, 0.55], diameter: 0.2, duration: 2.0}
+"""
+NODES = (1, 2, 3)
+
+
+def channel_name(request):
+    return f"test-run-{request.node.name}"
+
+
+def check_run(run, machine):
+    frames = read_frames(run)
+    for node in NODES:
+        check_startup_sequence(frames, node)
+    sent = check_targets_are_the_validated_setpoints(run, NODES)
+    check_feedback_followed(run, [d.following_error for d in machine.drives],
+                            [d.counts_per_meter for d in machine.drives])
+    return sent
+
+
+def test_paper_job_runs_end_to_end_on_the_virtual_bus(tmp_path, capsys, request):
+    job = load_job(PAPER_JOB)
+    code = main(["run", str(PAPER_JOB), "--channel", channel_name(request), "--log", str(tmp_path)])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    assert "completed: the job ran to its end" in out.out
+    sent = check_run(tmp_path, job.machine)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["outcome"] == "completed"
+    assert len(sent) == summary["stream_cycles"] + 20           # the stream, then the hold
+    assert summary["cycles"] == len(sent)
+
+
+@pytest.fixture
+def short_job(job_files):
+    return load_job(job_files(SHORT_JOB))
+
+
+def run_with(job, tmp_path, request, action=None, at=0.8):
+    """Run the job on the virtual bus; `action(sims)` is called `at` seconds into the loop."""
+    channel = channel_name(request)
+    machine = job.machine
+    sims = SimulatedDrives("virtual", channel, list(NODES), positions=home_counts_of(machine))
+    sims.start()
+    timer = None
+    if action is not None:
+        timer = threading.Timer(at + 0.5, action, args=(sims,))     # about 0.5 s of bring-up
+        timer.start()
+    try:
+        return run_job(job, interface="virtual", channel=channel, log_dir=tmp_path, realtime=False,
+                       simulated=sims)
+    finally:
+        if timer is not None:
+            timer.cancel()
+        sims.stop()
+
+
+FAULTS = [("following_error", 2, "following error"), ("drive_fault", 3, "emcy 0x"),
+          ("lost_heartbeat", 1, "heartbeat"), ("silent", 2, "no feedback")]
+
+
+@pytest.mark.parametrize("fault,node,message", FAULTS, ids=[f[0] for f in FAULTS])
+def test_an_injected_fault_stops_all_drives_and_keeps_the_log(short_job, tmp_path, request, fault, node, message):
+    with pytest.raises(RunFailed, match=f"drive {node}.*{message}|{message}.*") as caught:
+        run_with(short_job, tmp_path, request, lambda sims: sims.inject(node, fault))
+    assert f"drive {node}" in str(caught.value)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["outcome"] == "fault" and f"drive {node}" in summary["reason"]
+    frames = read_frames(tmp_path)
+    sent = rpdo_targets(frames, NODES)
+    feedback = read_feedback(tmp_path)
+    # the log is complete up to the stop: one feedback row per SYNC on the bus
+    assert len(feedback) == len(sent) == summary["cycles"]
+    # stopped within a bounded number of cycles of the fault, not at the end of the job
+    stream_cycles = summary["stream_cycles"]
+    assert len(sent) < stream_cycles
+    # after the last SYNC, every drive was told to quick-stop or disable by SDO
+    last_sync = max(i for i, f in enumerate(frames) if f[0] == 0x080)
+    for n in NODES:
+        after = [f for f in frames[last_sync:] if f[0] == 0x600 + n and f[1][1:3] == b"\x40\x60"]
+        assert after, f"drive {n} got no controlword after the stop"
+    np.testing.assert_array_equal(sent[:len(sent)], np.loadtxt(tmp_path / "setpoints.csv", delimiter=",",
+                                                              skiprows=1, usecols=(4, 5, 6))[:len(sent)])
+
+
+def test_the_run_refuses_a_bad_job_before_any_drive_is_enabled(job_files, tmp_path, capsys, request):
+    path = job_files(SHORT_JOB.replace("duration: 2.0", "duration: 0.05"))
+    assert main(["run", str(path), "--channel", channel_name(request), "--log", str(tmp_path)]) == 2
+    assert "error:" in capsys.readouterr().err
+    assert not (tmp_path / "bus.log").exists()
+
+
+def test_ctrl_c_mid_run_ends_in_a_controlled_stop_within_the_limits(short_job, tmp_path, request):
+    result = run_with(short_job, tmp_path, request, lambda sims: os.kill(os.getpid(), signal.SIGINT), at=1.0)
+    assert result.loop.outcome == "stopped" and "SIGINT" in result.loop.reason
+    machine = short_job.machine
+    frames = read_frames(tmp_path)
+    sent = rpdo_targets(frames, NODES)
+    cpm = np.array([d.counts_per_meter for d in machine.drives])
+    position = sent / cpm
+    stop = result.loop.stop_cycle
+    assert 100 < stop < len(result.stream.position) - 100
+    # the targets before the stop are the validated stream; after it, a ramp to rest
+    expected = np.round(result.stream.position[:stop] * cpm)
+    np.testing.assert_array_equal(sent[:stop], expected)
+    dt = machine.motion.cycle_time
+    for order, limit in ((1, machine.max_velocity), (2, machine.max_acceleration), (3, machine.max_jerk)):
+        diff = np.abs(np.diff(position[stop - 5:], n=order, axis=0)) / dt ** order
+        # counts are 10 nm: quantisation adds at most 2^order * 0.5 count per difference
+        slack = 2 ** order * 0.5 / cpm / dt ** order
+        assert np.all(diff <= limit * (1 + 1e-6) + slack), order
+    np.testing.assert_array_equal(sent[-1], sent[-2])                 # at rest at the end
+    ramp = controlled_stop(machine, result.stream.position[stop - 1], result.stream.velocity[stop - 1],
+                           result.stream.acceleration[stop - 1])
+    np.testing.assert_array_equal(sent[stop:stop + len(ramp)], np.round(ramp * cpm))
