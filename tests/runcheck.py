@@ -17,8 +17,10 @@ SYNC, NMT = 0x080, 0x000
 RPDO1, TPDO1, SDO_RX, BOOT = 0x200, 0x180, 0x600, 0x700
 
 
-def read_frames(run: Path) -> list[tuple[int, bytes]]:
-    return [(m.arbitration_id, bytes(m.data)) for m in can.CanutilsLogReader(str(run / "bus.log"))]
+def read_frames(run: Path, capture: Path | None = None) -> list[tuple[int, bytes]]:
+    """The frames of a candump-format log: the run's own bus.log, or another capture."""
+    path = capture if capture is not None else run / "bus.log"
+    return [(m.arbitration_id, bytes(m.data)) for m in can.CanutilsLogReader(str(path))]
 
 
 def read_setpoint_counts(run: Path) -> np.ndarray:
@@ -80,9 +82,9 @@ def rpdo_targets(frames, nodes) -> np.ndarray:
     return np.array(targets, dtype=np.int64)
 
 
-def check_targets_are_the_validated_setpoints(run: Path, nodes) -> np.ndarray:
+def check_targets_are_the_validated_setpoints(run: Path, nodes, capture: Path | None = None) -> np.ndarray:
     """Every RPDO target equals the validated setpoint of its cycle, in counts; returns them."""
-    sent = rpdo_targets(read_frames(run), nodes)
+    sent = rpdo_targets(read_frames(run, capture), nodes)
     setpoints = read_setpoint_counts(run)
     stream = len(setpoints)
     assert len(sent) >= min(stream, 10)
@@ -101,14 +103,14 @@ def tpdo_positions(frames, nodes) -> list[np.ndarray]:
     return [np.array(reported[n], dtype=np.int64) for n in nodes]
 
 
-def check_feedback_followed(run: Path, limits_m, counts_per_meter) -> float:
+def check_feedback_followed(run: Path, limits_m, counts_per_meter, capture: Path | None = None) -> float:
     """The drives' actual positions followed the targets within the following-error limit.
 
     From the frames alone: the position in a drive's n-th TPDO1 (sampled at SYNC n)
     against the target it was following, the one sent with SYNC n - 1. Returns the
     largest following error in metres.
     """
-    frames = read_frames(run)
+    frames = read_frames(run, capture)
     nodes = sorted({cob - RPDO1 for cob, _ in frames if RPDO1 < cob <= RPDO1 + 0x7F})
     targets = rpdo_targets(frames, nodes)
     worst = 0.0

@@ -1,5 +1,6 @@
 """The setpoint stream: limits by finite differences, synchronisation, slow-down and stops."""
 
+import dataclasses
 import numpy as np
 import pytest
 
@@ -131,8 +132,7 @@ def test_limits_far_too_tight_are_refused_with_a_clear_message(job_files, capsys
 def test_validation_refuses_a_setpoint_outside_the_joint_limits(job, stream):
     bad = stream.position.copy()
     bad[5000, 1] = job.machine.joints[1].max + 1e-6
-    broken = sp.Setpoints(stream.cycle_time, bad, stream.velocity, stream.acceleration, stream.path_start,
-                          stream.plan, stream.time_scale, stream.planned_duration)
+    broken = dataclasses.replace(stream, position=bad)
     with pytest.raises(sp.SetpointError, match=r"t = 5.0000 s \(cycle 5000\), slider_a: position"):
         sp.validate(broken, job.machine)
 
@@ -140,8 +140,7 @@ def test_validation_refuses_a_setpoint_outside_the_joint_limits(job, stream):
 def test_validation_refuses_a_jerk_spike(job, stream):
     bad = stream.position.copy()
     bad[6000, 0] += 2e-7          # 0.2 um: a step no servo should see; jerk 2e-7/1e-9 = 200 m/s^3
-    broken = sp.Setpoints(stream.cycle_time, bad, stream.velocity, stream.acceleration, stream.path_start,
-                          stream.plan, stream.time_scale, stream.planned_duration)
+    broken = dataclasses.replace(stream, position=bad)
     with pytest.raises(sp.SetpointError, match=r"table: jerk"):
         sp.validate(broken, job.machine)
 
@@ -149,8 +148,7 @@ def test_validation_refuses_a_jerk_spike(job, stream):
 def test_validation_refuses_a_path_deviation(job, stream):
     bad = stream.position.copy()
     bad[:, 2] += 20e-6                                    # a constant offset: smooth, but off the path
-    broken = sp.Setpoints(stream.cycle_time, bad, stream.velocity, stream.acceleration, stream.path_start,
-                          stream.plan, stream.time_scale, stream.planned_duration)
+    broken = dataclasses.replace(stream, position=bad)
     with pytest.raises(sp.SetpointError, match="path deviation"):
         sp.validate(broken, job.machine)
 

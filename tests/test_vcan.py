@@ -1,0 +1,166 @@
+"""Hardware-in-loop on a real SocketCAN vcan0: drives, controller and capture as separate processes.
+
+Run through tools/with-vcan (the README's test command does): on a host with vcan0 up
+they run there; elsewhere in a small Linux guest whose kernel has CAN. The machine is
+the default one at a 10 ms cycle, because Python under the guest's software emulation
+is about twelve times slower than on the host.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.job import load_job
+from controller.setpoints import controlled_stop
+
+from conftest import machine_text
+from runcheck import (check_feedback_followed, check_startup_sequence, check_targets_are_the_validated_setpoints,
+                      read_frames, rpdo_targets)
+
+pytestmark = pytest.mark.vcan
+
+CHANNEL = "vcan0"
+NODES = (1, 2, 3)
+JOB = """machine: machine.yaml
+strategy: optimal
+path:
+  - circle: {centre: [0.1, 0.55], diameter: 0.2, duration: 3.0}
+"""
+
+
+def orthoglide(*args: str) -> list[str]:
+    return [sys.executable, "-m", "controller.cli", *args]
+
+
+@pytest.fixture
+def job_path(job_files):
+    machine = machine_text(**{"interface:": "interface: socketcan", "channel:": f"channel: {CHANNEL}",
+                              "cycle_time:": "cycle_time: 0.01", "waypoint_interval:": "waypoint_interval: 0.05",
+                              "heartbeat_period:": "heartbeat_period: 0.2",
+                              "feedback_timeout_cycles:": "feedback_timeout_cycles: 10"})
+    return job_files(JOB, machine)
+
+
+class Bench:
+    """The processes of one test: simulated drives (one process per drive) and a capture."""
+
+    def __init__(self, directory: Path, machine_file: Path):
+        self.directory = directory
+        self.capture = directory / "capture.log"
+        self.processes: dict[str, subprocess.Popen] = {}
+        self._start("capture", [sys.executable, "-m", "can.logger", "-i", "socketcan", "-c", CHANNEL,
+                                "-f", str(self.capture)])
+        time.sleep(1.0)
+        for node in NODES:
+            self._start(f"drive{node}", orthoglide("sim-drives", "--bus", "socketcan", "--channel", CHANNEL,
+                                                    "--nodes", str(node), "--machine", str(machine_file)))
+        self._wait_for_boot()
+
+    def _start(self, name: str, command: list[str]) -> None:
+        out = open(self.directory / f"{name}.out", "w")
+        self.processes[name] = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
+
+    def _wait_for_boot(self, timeout: float = 60.0) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            text = self.capture.read_text() if self.capture.exists() else ""
+            if all(f"{0x700 + n:03X}#00" in text for n in NODES):
+                return
+            time.sleep(0.2)
+        raise AssertionError("the simulated drives did not boot on vcan0: " +
+                             " | ".join((self.directory / f"drive{n}.out").read_text()[-300:] for n in NODES))
+
+    def stop(self) -> None:
+        for name, process in self.processes.items():
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        for process in self.processes.values():
+            try:
+                process.wait(30)
+            except subprocess.TimeoutExpired:
+                process.kill()
+
+
+@pytest.fixture
+def bench(tmp_path, job_path):
+    bench = Bench(tmp_path, job_path.parent / "machine.yaml")
+    yield bench
+    bench.stop()
+
+
+def start_run(tmp_path: Path, job_path: Path) -> subprocess.Popen:
+    return subprocess.Popen(orthoglide("run", str(job_path), "--bus", "socketcan", "--channel", CHANNEL,
+                                       "--log", str(tmp_path / "run"), "--no-realtime"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_motion(run_dir: Path, cycles: int, timeout: float = 120.0) -> None:
+    """Until the run's feedback log has `cycles` rows (it is flushed while the job runs)."""
+    end = time.monotonic() + timeout
+    feedback = run_dir / "feedback.csv"
+    while time.monotonic() < end:
+        if feedback.exists() and feedback.read_text().count("\n") > cycles:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"the run did not reach cycle {cycles}")
+
+
+def test_job_runs_across_processes_on_vcan0(tmp_path, job_path, bench):
+    run = start_run(tmp_path, job_path)
+    out, err = run.communicate(timeout=600)
+    assert run.returncode == 0, err
+    assert "completed" in out
+    bench.stop()
+    machine = load_job(job_path).machine
+    frames = read_frames(tmp_path / "run", bench.capture)
+    for node in NODES:
+        check_startup_sequence(frames, node)
+    sent = check_targets_are_the_validated_setpoints(tmp_path / "run", NODES, bench.capture)
+    assert len(sent) > 300
+    check_feedback_followed(tmp_path / "run", [d.following_error for d in machine.drives],
+                            [d.counts_per_meter for d in machine.drives], bench.capture)
+
+
+def test_killed_drive_process_stops_the_others_and_fails_the_run(tmp_path, job_path, bench):
+    run = start_run(tmp_path, job_path)
+    wait_for_motion(tmp_path / "run", 80)
+    bench.processes["drive2"].kill()
+    out, err = run.communicate(timeout=300)
+    assert run.returncode == 1, (out, err)
+    assert "drive 2" in err and "all drives stopped" in err
+    bench.stop()
+    frames = read_frames(tmp_path / "run", bench.capture)
+    sent = rpdo_targets(frames, NODES)
+    assert len(sent) < len(np.loadtxt(tmp_path / "run" / "setpoints.csv", delimiter=",", skiprows=1))
+    last_sync = max(i for i, f in enumerate(frames) if f[0] == 0x080)
+    for node in (1, 3):                      # the drives still alive were stopped by SDO
+        assert any(f[0] == 0x600 + node and f[1][1:3] == b"\x40\x60" for f in frames[last_sync:]), node
+
+
+def test_ctrl_c_ends_in_a_controlled_stop_on_vcan0(tmp_path, job_path, bench):
+    run = start_run(tmp_path, job_path)
+    wait_for_motion(tmp_path / "run", 120)
+    run.send_signal(signal.SIGINT)
+    out, err = run.communicate(timeout=300)
+    assert run.returncode == 130, (out, err)
+    assert "stopped: interrupted (SIGINT)" in out
+    bench.stop()
+    machine = load_job(job_path).machine
+    sent = rpdo_targets(read_frames(tmp_path / "run", bench.capture), NODES)
+    position = sent / np.array([d.counts_per_meter for d in machine.drives])
+    setpoints = np.loadtxt(tmp_path / "run" / "setpoints.csv", delimiter=",", skiprows=1)
+    assert len(sent) < len(setpoints)
+    dt = machine.motion.cycle_time
+    for order, limit in ((1, machine.max_velocity), (2, machine.max_acceleration), (3, machine.max_jerk)):
+        diff = np.abs(np.diff(position, n=order, axis=0)) / dt ** order
+        slack = 2 ** order * 0.5 / 1e8 / dt ** order
+        assert np.all(diff <= limit * (1 + 1e-6) + slack), order
+    np.testing.assert_array_equal(sent[-1], sent[-2])
