@@ -133,6 +133,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         loop = ServoLoop(group, machine, stream, runlog, stop, progress)
         targets = loop.targets[:len(stream.position)]
         runlog.write_setpoints(stream.t, stream.position, targets)
+        runlog.start()                                            # feedback flushed as it comes
         if np.any(targets[0] != counts):
             # the approach starts at the positions read: the first target must equal them
             raise RunRefused(f"first targets {targets[0].tolist()} differ from the drives' {counts.tolist()}")

@@ -135,3 +135,16 @@ def test_ctrl_c_mid_run_ends_in_a_controlled_stop_within_the_limits(short_job, t
     ramp = controlled_stop(machine, result.stream.position[stop - 1], result.stream.velocity[stop - 1],
                            result.stream.acceleration[stop - 1])
     np.testing.assert_array_equal(sent[stop:stop + len(ramp)], np.round(ramp * cpm))
+
+
+def test_the_log_is_on_disk_while_the_job_runs(short_job, tmp_path, request):
+    seen = {}
+
+    def look(sims):
+        seen["feedback"] = (tmp_path / "feedback.csv").read_text().count("\n")
+        seen["capture"] = (tmp_path / "bus.log").stat().st_size
+
+    result = run_with(short_job, tmp_path, request, look, at=1.0)
+    assert result.loop.outcome == "completed"
+    assert 100 < seen["feedback"] < result.loop.cycles          # rows flushed mid-job, not only at the end
+    assert seen["capture"] > 10_000

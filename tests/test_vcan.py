@@ -2,8 +2,8 @@
 
 Run through tools/with-vcan (the README's test command does): on a host with vcan0 up
 they run there; elsewhere in a small Linux guest whose kernel has CAN. The machine is
-the default one at a 10 ms cycle, because Python under the guest's software emulation
-is about twelve times slower than on the host.
+the default one at a 20 ms cycle (and the drives given 0.5 s to answer), because Python
+under the guest's software emulation is about twelve times slower than on the host.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
@@ -43,9 +44,9 @@ def orthoglide(*args: str) -> list[str]:
 @pytest.fixture
 def job_path(job_files):
     machine = machine_text(**{"interface:": "interface: socketcan", "channel:": f"channel: {CHANNEL}",
-                              "cycle_time:": "cycle_time: 0.01", "waypoint_interval:": "waypoint_interval: 0.05",
-                              "heartbeat_period:": "heartbeat_period: 0.2",
-                              "feedback_timeout_cycles:": "feedback_timeout_cycles: 10"})
+                              "cycle_time:": "cycle_time: 0.02", "waypoint_interval:": "waypoint_interval: 0.02",
+                              "heartbeat_period:": "heartbeat_period: 0.5",
+                              "feedback_timeout_cycles:": "feedback_timeout_cycles: 25"})
     return job_files(JOB, machine)
 
 
@@ -69,14 +70,17 @@ class Bench:
         self.processes[name] = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
 
     def _wait_for_boot(self, timeout: float = 60.0) -> None:
+        """Until every drive process has said something on vcan0 (boot-up or heartbeat)."""
+        heard: set[int] = set()
         end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            text = self.capture.read_text() if self.capture.exists() else ""
-            if all(f"{0x700 + n:03X}#00" in text for n in NODES):
-                return
-            time.sleep(0.2)
-        raise AssertionError("the simulated drives did not boot on vcan0: " +
-                             " | ".join((self.directory / f"drive{n}.out").read_text()[-300:] for n in NODES))
+        with can.Bus(interface="socketcan", channel=CHANNEL) as bus:
+            while heard != set(NODES) and time.monotonic() < end:
+                msg = bus.recv(0.5)
+                if msg is not None and msg.arbitration_id - 0x700 in NODES:
+                    heard.add(msg.arbitration_id - 0x700)
+        if heard != set(NODES):
+            raise AssertionError("the simulated drives did not come up on vcan0: " +
+                                 " | ".join((self.directory / f"drive{n}.out").read_text()[-300:] for n in NODES))
 
     def stop(self) -> None:
         for name, process in self.processes.items():
@@ -124,14 +128,14 @@ def test_job_runs_across_processes_on_vcan0(tmp_path, job_path, bench):
     for node in NODES:
         check_startup_sequence(frames, node)
     sent = check_targets_are_the_validated_setpoints(tmp_path / "run", NODES, bench.capture)
-    assert len(sent) > 300
+    assert len(sent) > 150
     check_feedback_followed(tmp_path / "run", [d.following_error for d in machine.drives],
                             [d.counts_per_meter for d in machine.drives], bench.capture)
 
 
 def test_killed_drive_process_stops_the_others_and_fails_the_run(tmp_path, job_path, bench):
     run = start_run(tmp_path, job_path)
-    wait_for_motion(tmp_path / "run", 80)
+    wait_for_motion(tmp_path / "run", 40)
     bench.processes["drive2"].kill()
     out, err = run.communicate(timeout=300)
     assert run.returncode == 1, (out, err)
@@ -147,7 +151,7 @@ def test_killed_drive_process_stops_the_others_and_fails_the_run(tmp_path, job_p
 
 def test_ctrl_c_ends_in_a_controlled_stop_on_vcan0(tmp_path, job_path, bench):
     run = start_run(tmp_path, job_path)
-    wait_for_motion(tmp_path / "run", 120)
+    wait_for_motion(tmp_path / "run", 60)
     run.send_signal(signal.SIGINT)
     out, err = run.communicate(timeout=300)
     assert run.returncode == 130, (out, err)
