@@ -19,6 +19,7 @@ from . import kinematics as kin
 from . import redundancy
 from .job import Job
 from .machine import Machine
+from .timelaw import build_time_law
 
 CSV_HEADER = ("t", "x", "y", "rho1", "rho2", "rho3", "kappa")
 LIMIT_TOLERANCE = 1e-6      # m: a joint this close to a limit is "on" it
@@ -70,7 +71,7 @@ def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None
     """
     machine, path = job.machine, job.path
     strategy = strategy or job.strategy
-    law = _time_law(job).scaled(time_scale)
+    law = build_time_law(job.path, job.path_limits).scaled(time_scale)
     t = sample_times(law.duration, step or machine.motion.cycle_time)
     s, _, _ = law.sample(t)
     xy = path.point(s)
@@ -97,11 +98,6 @@ def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None
         raise PlanError(f"path point {i} (t = {t[i]:.4f} s) crosses a parallel singularity")
     on_limit = np.any((rho <= machine.lower + LIMIT_TOLERANCE) | (rho >= machine.upper - LIMIT_TOLERANCE), axis=1)
     return Plan(strategy, t, xy, rho, k, int(assembly[0]), on_limit, tuple(notes))
-
-
-def _time_law(job: Job):
-    from .timelaw import build_time_law
-    return build_time_law(job.path, job.path_limits)
 
 
 def _start_table_position(job: Job, first_xy: np.ndarray) -> float:

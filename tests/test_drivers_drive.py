@@ -34,7 +34,7 @@ class Machine:
 
     def run(self, streams, cycles, start=0, period=0.001):
         """A minimal 1 kHz CSP loop: RPDOs, SYNC, fault poll, sleep to the next cycle."""
-        feedback, t0 = self.group.feedback, time.perf_counter()
+        t0 = time.perf_counter()
         for k in range(start, start + cycles):
             for stream in streams:
                 self.bus.send(stream.frame(k))

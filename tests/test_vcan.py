@@ -8,7 +8,6 @@ under the guest's software emulation is about twelve times slower than on the ho
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -20,7 +19,6 @@ import numpy as np
 import pytest
 
 from controller.job import load_job
-from controller.setpoints import controlled_stop
 
 from conftest import machine_text
 from runcheck import (check_feedback_followed, check_startup_sequence, check_targets_are_the_validated_setpoints,
