@@ -4,6 +4,7 @@ import json
 import os
 import signal
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -58,22 +59,33 @@ def short_job(job_files):
     return load_job(job_files(SHORT_JOB))
 
 
-def run_with(job, tmp_path, request, action=None, at=0.8):
-    """Run the job on the virtual bus; `action(sims)` is called `at` seconds into the loop."""
+def after_cycles(directory, cycles, action, sims, timeout=60.0):
+    """Call `action(sims)` once the run's feedback log has `cycles` rows (it is flushed mid-job)."""
+    end = time.monotonic() + timeout
+    feedback = directory / "feedback.csv"
+    while time.monotonic() < end:
+        if feedback.exists() and feedback.read_text().count("\n") > cycles:
+            action(sims)
+            return
+        time.sleep(0.02)
+
+
+def run_with(job, tmp_path, request, action=None, at=800):
+    """Run the job on the virtual bus; `action(sims)` is called `at` cycles into the loop."""
     channel = channel_name(request)
     machine = job.machine
     sims = SimulatedDrives("virtual", channel, list(NODES), positions=home_counts_of(machine))
     sims.start()
-    timer = None
+    watcher = None
     if action is not None:
-        timer = threading.Timer(at + 0.5, action, args=(sims,))     # about 0.5 s of bring-up
-        timer.start()
+        watcher = threading.Thread(target=after_cycles, args=(tmp_path, at, action, sims), daemon=True)
+        watcher.start()
     try:
         return run_job(job, interface="virtual", channel=channel, log_dir=tmp_path, realtime=False,
                        simulated=sims)
     finally:
-        if timer is not None:
-            timer.cancel()
+        if watcher is not None:
+            watcher.join(5)
         sims.stop()
 
 
@@ -113,7 +125,7 @@ def test_the_run_refuses_a_bad_job_before_any_drive_is_enabled(job_files, tmp_pa
 
 
 def test_ctrl_c_mid_run_ends_in_a_controlled_stop_within_the_limits(short_job, tmp_path, request):
-    result = run_with(short_job, tmp_path, request, lambda sims: os.kill(os.getpid(), signal.SIGINT), at=1.0)
+    result = run_with(short_job, tmp_path, request, lambda sims: os.kill(os.getpid(), signal.SIGINT), at=1000)
     assert result.loop.outcome == "stopped" and "SIGINT" in result.loop.reason
     machine = short_job.machine
     frames = read_frames(tmp_path)
@@ -144,7 +156,7 @@ def test_the_log_is_on_disk_while_the_job_runs(short_job, tmp_path, request):
         seen["feedback"] = (tmp_path / "feedback.csv").read_text().count("\n")
         seen["capture"] = (tmp_path / "bus.log").stat().st_size
 
-    result = run_with(short_job, tmp_path, request, look, at=1.0)
+    result = run_with(short_job, tmp_path, request, look, at=1000)
     assert result.loop.outcome == "completed"
     assert 100 < seen["feedback"] < result.loop.cycles          # rows flushed mid-job, not only at the end
     assert seen["capture"] > 10_000
