@@ -167,3 +167,15 @@ def test_a_path_through_a_singular_region_is_refused_with_point_and_time(job_fil
                              "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10.0}\n"))
     with pytest.raises(PlanError, match=r"path point \d+ \(t = [\d.]+ s\)"):
         plan_job(job)
+
+
+def test_compare_writes_the_summary_and_the_figures(tmp_path, capsys):
+    from controller.cli import main
+    assert main(["compare", str(PAPER_JOB), "--out", str(tmp_path)]) == 0
+    rows = (tmp_path / "summary.csv").read_text().splitlines()
+    assert rows[0] == "strategy,max,mean,p95,feasible"
+    assert [r.split(",")[0] for r in rows[1:]] == list(STRATEGIES)
+    fixed = dict(zip(rows[0].split(","), rows[1].split(",")))
+    assert float(fixed["max"]) > 50 and fixed["feasible"] == "True"
+    for name in ("paths.png", "joints.png", "kappa.png", "kappa_per_strategy.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
