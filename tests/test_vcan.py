@@ -2,7 +2,7 @@
 
 Run through tools/with-vcan (the README's test command does): on a host with vcan0 up
 they run there; elsewhere in a small Linux guest whose kernel has CAN. The machine is
-the default one at a 20 ms cycle (and the drives given 0.5 s to answer), because Python
+the default one at a 20 ms cycle (and the drives given 1 s to answer), because Python
 under the guest's software emulation is about twelve times slower than on the host.
 """
 
@@ -44,7 +44,7 @@ def job_path(job_files):
     machine = machine_text(**{"interface:": "interface: socketcan", "channel:": f"channel: {CHANNEL}",
                               "cycle_time:": "cycle_time: 0.02", "waypoint_interval:": "waypoint_interval: 0.02",
                               "heartbeat_period:": "heartbeat_period: 0.5",
-                              "feedback_timeout_cycles:": "feedback_timeout_cycles: 25"})
+                              "feedback_timeout_cycles:": "feedback_timeout_cycles: 50"})
     return job_files(JOB, machine)
 
 
