@@ -70,7 +70,6 @@ class _Follower:
     """One reusable Ruckig calculator for three synchronised axes at the machine's limits."""
 
     def __init__(self, machine: Machine):
-        self.cycle = machine.motion.cycle_time
         self.ruckig = Ruckig(3)
         self.input = InputParameter(3)
         self.input.max_velocity = machine.max_velocity.tolist()
