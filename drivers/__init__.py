@@ -7,7 +7,7 @@ simulated drives that are nodes on a bus like real ones. Nothing here knows the 
 or the machine file: callers pass plain parameters.
 """
 
-from pathlib import Path
+from orthoglide.data import DRIVE_EDS, shipped
 
 #: The EDS of the drive the controller expects, which the simulated drive also serves.
-EDS_PATH = Path(__file__).resolve().parent.parent / "config" / "orthoglide-drive.eds"
+EDS_PATH = shipped(DRIVE_EDS)

@@ -4,7 +4,7 @@ import re
 
 import pytest
 
-from controller.cli import main
+from orthoglide.cli.main import main
 
 from conftest import MACHINE_FILE, PAPER_JOB_TEXT, machine_text
 
@@ -150,5 +150,5 @@ def test_a_path_leaving_the_workspace_names_point_and_time(capsys, job_files):
 
 
 def test_the_shipped_machine_file_is_valid():
-    from controller.machine import load_machine
+    from orthoglide.config.machine import load_machine
     assert load_machine(MACHINE_FILE).drives[0].node_id == 1

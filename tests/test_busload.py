@@ -2,7 +2,7 @@
 
 import pytest
 
-from drivers.busload import (BusLoadError, check_load, csp_payload_sizes, cycle_bits,
+from orthoglide.drivers.busload import (BusLoadError, check_load, csp_payload_sizes, cycle_bits,
                              frame_bits, load)
 
 

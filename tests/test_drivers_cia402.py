@@ -4,8 +4,8 @@ import canopen
 import pytest
 from canopen.objectdictionary import ODVariable
 
-from drivers import EDS_PATH
-from drivers import cia402 as ds
+from orthoglide.drivers import EDS_PATH
+from orthoglide.drivers import cia402 as ds
 
 SOD, RTSO, SO, OE = 'SWITCH ON DISABLED', 'READY TO SWITCH ON', 'SWITCHED ON', 'OPERATION ENABLED'
 QSA, FRA, FAULT, NRTSO = 'QUICK STOP ACTIVE', 'FAULT REACTION ACTIVE', 'FAULT', 'NOT READY TO SWITCH ON'

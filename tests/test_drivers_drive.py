@@ -13,11 +13,11 @@ import can
 import numpy as np
 import pytest
 
-from drivers import cia402 as ds
-from drivers import frames
-from drivers.drive import DriveError, DriveGroup, csp_configuration
-from drivers.feedback import Feedback
-from drivers.sim_drive import SimulatedDrives
+from orthoglide.drivers import cia402 as ds
+from orthoglide.drivers import frames
+from orthoglide.drivers.drive import DriveError, DriveGroup, csp_configuration
+from orthoglide.drivers.feedback import Feedback
+from orthoglide.drivers.sim_drive import SimulatedDrives
 
 NODES = (1, 2, 3)
 POSITIONS = (1000, -2000, 3_000_000)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from drivers import frames
-from drivers.scaling import ScalingError, to_counts, to_meters
+from orthoglide.drivers import frames
+from orthoglide.drivers.scaling import ScalingError, to_counts, to_meters
 
 
 def test_cob_ids_are_the_cia301_predefined_set():

@@ -19,9 +19,9 @@ import canopen
 import pytest
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from drivers import EDS_PATH, frames
-from drivers import cia402 as ds
-from drivers.sim_drive import SimulatedDrives, serve
+from orthoglide.drivers import EDS_PATH, frames
+from orthoglide.drivers import cia402 as ds
+from orthoglide.drivers.sim_drive import SimulatedDrives, serve
 
 NODE = 1
 START = 1000                 # counts, the drive's position at power-on
@@ -440,7 +440,7 @@ def test_injected_silence_answers_nothing(rig):
 
 def test_serve_runs_until_sigterm_and_exits_0():
     code = ("import logging, sys; logging.basicConfig(level=logging.INFO);"
-            "from drivers.sim_drive import serve; sys.exit(serve('virtual', 'serve-test', [1, 2, 3]))")
+            "from orthoglide.drivers.sim_drive import serve; sys.exit(serve('virtual', 'serve-test', [1, 2, 3]))")
     process = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
     watchdog = threading.Timer(10, process.kill)
     watchdog.start()

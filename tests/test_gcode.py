@@ -6,11 +6,11 @@ import re
 import numpy as np
 import pytest
 
-from controller.cli import main
-from controller.config import ConfigError
-from controller.gcode import read_gcode
-from controller.job import load_job
-from controller.path import Arc, Line
+from orthoglide.cli.main import main
+from orthoglide.config.yamlfile import ConfigError
+from orthoglide.config.gcode import read_gcode
+from orthoglide.config.job import load_job
+from orthoglide.model.path import Arc, Line
 
 from conftest import CONFIG
 

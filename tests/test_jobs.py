@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from controller.cli import main
-from controller.job import load_job
+from orthoglide.cli.main import main
+from orthoglide.config.job import load_job
 
 from conftest import CONFIG, PAPER_JOB_TEXT, machine_text
 

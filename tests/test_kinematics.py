@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from controller import kinematics as kin
+from orthoglide.model import kinematics as kin
 
 
 def random_geometry(rng):

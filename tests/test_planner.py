@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from controller import kinematics as kin
-from controller import redundancy
-from controller.job import STRATEGIES, load_job
-from controller.planner import PlanError, dynamic_problems, plan_job, read_csv, write_csv
-from controller.timelaw import build_time_law
+from orthoglide.model import kinematics as kin
+from orthoglide.plan import redundancy
+from orthoglide.config.job import STRATEGIES, load_job
+from orthoglide.plan.planner import PlanError, dynamic_problems, plan_job, read_csv, write_csv
+from orthoglide.plan.timelaw import build_time_law
 
 from conftest import PAPER_JOB, PAPER_JOB_TEXT, machine_text
 
@@ -170,7 +170,7 @@ def test_a_path_through_a_singular_region_is_refused_with_point_and_time(job_fil
 
 
 def test_compare_writes_the_summary_and_the_figures(tmp_path, capsys):
-    from controller.cli import main
+    from orthoglide.cli.main import main
     assert main(["compare", str(PAPER_JOB), "--out", str(tmp_path)]) == 0
     rows = (tmp_path / "summary.csv").read_text().splitlines()
     assert rows[0] == "strategy,max,mean,p95,feasible"

@@ -9,11 +9,11 @@ import time
 import numpy as np
 import pytest
 
-from controller.cli import main
-from controller.job import load_job
-from controller.run import RunFailed, home_counts_of, run_job
-from controller.setpoints import controlled_stop
-from drivers.sim_drive import SimulatedDrives
+from orthoglide.cli.main import main
+from orthoglide.config.job import load_job
+from orthoglide.run.run import RunFailed, home_counts_of, run_job
+from orthoglide.stream.setpoints import controlled_stop
+from orthoglide.drivers.sim_drive import SimulatedDrives
 
 from conftest import PAPER_JOB
 from runcheck import (check_feedback_followed, check_startup_sequence, check_targets_are_the_validated_setpoints,

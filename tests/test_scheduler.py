@@ -11,8 +11,8 @@ import random
 
 import pytest
 
-from controller import scheduler
-from controller.scheduler import CycleClock, CycleStats, realtime_setup
+from orthoglide.servo import clock as scheduler
+from orthoglide.servo.clock import CycleClock, CycleStats, realtime_setup
 
 MS = 1_000_000   # ns
 US = 1_000       # ns
@@ -177,7 +177,7 @@ def test_realtime_setup_warns_for_each_refusal_and_reports_it(monkeypatch, caplo
 
     monkeypatch.setattr(scheduler.os, "sched_setscheduler", refuse)
     monkeypatch.setattr(scheduler, "_mlockall", lambda flags: 12)      # ENOMEM
-    with caplog.at_level(logging.WARNING, logger="controller.scheduler"):
+    with caplog.at_level(logging.WARNING, logger="orthoglide.servo.clock"):
         status = realtime_setup(50)
     assert (status.fifo, status.priority, status.memory_locked) == (False, 0, False)
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
@@ -187,7 +187,7 @@ def test_realtime_setup_warns_for_each_refusal_and_reports_it(monkeypatch, caplo
 
 
 def test_bench_returns_both_loops_as_one_json_object():
-    from controller.scheduler_bench import bench, format_table
+    from orthoglide.servo.clock_bench import bench, format_table
     result = bench(0.001, 20, use_realtime=False)
     decoded = json.loads(json.dumps(result))
     assert decoded["period_s"] == 0.001 and decoded["cycles"] == 20

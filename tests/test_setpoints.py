@@ -4,11 +4,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from controller import kinematics as kin
-from controller import setpoints as sp
-from controller.cli import main
-from controller.job import load_job
-from controller.planner import plan_job
+from orthoglide.model import kinematics as kin
+from orthoglide.stream import setpoints as sp
+from orthoglide.cli.main import main
+from orthoglide.config.job import load_job
+from orthoglide.plan.planner import plan_job
 
 from conftest import PAPER_JOB, PAPER_JOB_TEXT, machine_text
 

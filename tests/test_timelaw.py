@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from controller.path import Arc, Line, Path
-from controller.timelaw import PathLimits, build_time_law, feed_for_duration, rest_to_rest_duration
+from orthoglide.model.path import Arc, Line, Path
+from orthoglide.plan.timelaw import PathLimits, build_time_law, feed_for_duration, rest_to_rest_duration
 
 LIMITS = PathLimits(max_acceleration=2.0, max_jerk=50.0)
 

@@ -18,7 +18,7 @@ import can
 import numpy as np
 import pytest
 
-from controller.job import load_job
+from orthoglide.config.job import load_job
 
 from conftest import machine_text
 from runcheck import (check_feedback_followed, check_startup_sequence, check_targets_are_the_validated_setpoints,
@@ -36,7 +36,7 @@ path:
 
 
 def orthoglide(*args: str) -> list[str]:
-    return [sys.executable, "-m", "controller.cli", *args]
+    return [sys.executable, "-m", "orthoglide", *args]
 
 
 @pytest.fixture

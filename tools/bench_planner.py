@@ -11,13 +11,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from controller.job import STRATEGIES, load_job  # noqa: E402
-from controller.planner import plan_job  # noqa: E402
+from orthoglide.data import shipped
+from orthoglide.config.job import STRATEGIES, load_job
+from orthoglide.plan.planner import plan_job
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,7 +22,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=10_000)
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args(argv)
-    job = load_job(ROOT / "config" / "jobs" / "paper-circle.yaml")
+    job = load_job(shipped("jobs/paper-circle.yaml"))
     duration = 10.0
     step = duration / args.points                 # about `points` samples over the 10 s job
     print(f"paper circle, {args.points} path points, best of {args.repeat} (one core)")

@@ -11,14 +11,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from controller import setpoints  # noqa: E402
-from controller.job import load_job  # noqa: E402
-from controller.planner import plan_job  # noqa: E402
+from orthoglide.stream import setpoints
+from orthoglide.data import shipped
+from orthoglide.config.job import load_job
+from orthoglide.plan.planner import plan_job
 
 
 def best_of(repeat: int, work) -> tuple[float, object]:
@@ -34,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
     args = parser.parse_args(argv)
-    job = load_job(ROOT / "config" / "jobs" / "paper-circle.yaml")
+    job = load_job(shipped("jobs/paper-circle.yaml"))
     plan = plan_job(job)
     seconds, stream = best_of(args.repeat, lambda: setpoints.generate(job, job.machine.home, plan))
     check, _ = best_of(args.repeat, lambda: setpoints.validate(stream, job.machine))

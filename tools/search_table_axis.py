@@ -13,16 +13,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from controller import kinematics as kin  # noqa: E402
-from controller import redundancy  # noqa: E402
-from controller.machine import load_machine  # noqa: E402
+from orthoglide.model import kinematics as kin
+from orthoglide.plan import redundancy
+from orthoglide.data import DEFAULT_MACHINE, shipped
+from orthoglide.config.machine import load_machine
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--origin-step", type=float, default=0.25)
     parser.add_argument("--show", type=int, default=8)
     args = parser.parse_args(argv)
-    machine = load_machine(ROOT / "config" / "machine.yaml")
+    machine = load_machine(shipped(DEFAULT_MACHINE))
     angle = np.linspace(0, 2 * np.pi, 241)
     circle = np.column_stack([0.1 + 0.4 * np.cos(angle), 0.55 + 0.4 * np.sin(angle)])
     origins = np.arange(-1.0, 1.0 + 1e-9, args.origin_step)

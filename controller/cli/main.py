@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError
-from .job import STRATEGIES, load_job
-from .planner import PlanError, plan_job, write_csv
+from orthoglide.config.yamlfile import ConfigError
+from orthoglide.data import DEFAULT_MACHINE, shipped
+from orthoglide.config.job import STRATEGIES, load_job
+from orthoglide.plan.planner import PlanError, plan_job, write_csv
 
 EXIT_USAGE = 2
 
@@ -53,7 +54,7 @@ def cmd_plan(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from .compare import compare_strategies, write_figures, write_summary
+    from orthoglide.report.compare import compare_strategies, write_figures, write_summary
 
     job = _job(args)
     out = Path(args.out)
@@ -89,7 +90,7 @@ def _start_pose(args, job):
 
 
 def _setpoints(args, job):
-    from . import setpoints
+    from orthoglide.stream import setpoints
 
     try:
         plan = plan_job(job, args.strategy)
@@ -115,7 +116,7 @@ def print_stream_report(job, stream, report) -> None:
 
 
 def cmd_setpoints(args) -> int:
-    from .setpoints import write_csv as write_setpoints
+    from orthoglide.stream.setpoints import write_csv as write_setpoints
 
     job = _job(args)
     stream, report = _setpoints(args, job)
@@ -128,7 +129,7 @@ def cmd_setpoints(args) -> int:
 
 
 def cmd_check(args) -> int:
-    from .preflight import check_job
+    from orthoglide.run.checks import check_job
 
     job = _job(args)
     report = check_job(job, _start_pose(args, job))
@@ -146,7 +147,7 @@ def cmd_check(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .scheduler_bench import main as bench_scheduler
+    from orthoglide.servo.clock_bench import main as bench_scheduler
 
     return bench_scheduler(args.options)
 
@@ -154,7 +155,7 @@ def cmd_bench(args) -> int:
 def cmd_run(args) -> int:
     from datetime import datetime
 
-    from .run import RunFailed, RunRefused, run_job
+    from orthoglide.run.run import RunFailed, RunRefused, run_job
 
     job = _job(args)
     bus = job.machine.bus
@@ -198,10 +199,10 @@ def cmd_run(args) -> int:
 
 
 def cmd_sim_drives(args) -> int:
-    from drivers.sim_drive import serve
+    from orthoglide.drivers.sim_drive import serve
 
-    from .machine import load_machine
-    from .run import home_counts_of
+    from orthoglide.config.machine import load_machine
+    from orthoglide.run.run import home_counts_of
 
     machine = load_machine(args.machine)
     nodes = [int(n) for n in args.nodes.split(",")] if args.nodes else [d.node_id for d in machine.drives]
@@ -255,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--bus", default="socketcan", choices=("virtual", "socketcan"))
     sim.add_argument("--channel", default="vcan0")
     sim.add_argument("--nodes", help="node ids, e.g. 1,2,3 (default: the machine's drives)")
-    sim.add_argument("--machine", default=str(Path(__file__).resolve().parent.parent / "config" / "machine.yaml"),
+    sim.add_argument("--machine", default=str(shipped(DEFAULT_MACHINE)),
                      help="machine file for node ids and power-on positions")
     sim.set_defaults(run=cmd_sim_drives)
 

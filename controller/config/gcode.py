@@ -67,9 +67,9 @@ from pathlib import Path as FilePath
 
 import yaml
 
-from .config import ConfigError, Section, read_text
-from .path import Arc, Line, Segment
-from .timelaw import PathLimits
+from orthoglide.config.yamlfile import ConfigError, Section, read_text
+from orthoglide.model.path import Arc, Line, Segment
+from orthoglide.plan.timelaw import PathLimits
 
 log = logging.getLogger(__name__)
 

@@ -13,10 +13,10 @@ import math
 from dataclasses import dataclass
 from pathlib import Path as FilePath
 
-from .config import ConfigError, Section, load_section
-from .machine import Machine, load_machine
-from .path import Arc, Line, Path, Segment
-from .timelaw import PathLimits, feed_for_duration
+from orthoglide.config.yamlfile import ConfigError, Section, load_section
+from orthoglide.config.machine import Machine, load_machine
+from orthoglide.model.path import Arc, Line, Path, Segment
+from orthoglide.plan.timelaw import PathLimits, feed_for_duration
 
 STRATEGIES = ("fixed", "least_norm", "optimal", "global")
 
@@ -109,7 +109,7 @@ def _segments(root: Section, limits: PathLimits) -> tuple[Segment, ...]:
     if "gcode" in root:
         if "path" in root:
             raise root.error("gcode", "give either path or gcode, not both")
-        from .gcode import read_gcode_section
+        from orthoglide.config.gcode import read_gcode_section
         return read_gcode_section(root.section("gcode"), start, limits)
     segments: list[Segment] = []
     for index, item, line in root.sequence("path"):

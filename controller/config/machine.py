@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, Section, load_section
-from .kinematics import Geometry, unit
+from orthoglide.config.yamlfile import ConfigError, Section, load_section
+from orthoglide.model.kinematics import Geometry, unit
 
 JOINT_NAMES = ("table", "slider_a", "slider_b")
 

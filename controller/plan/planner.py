@@ -15,11 +15,11 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
-from . import kinematics as kin
-from . import redundancy
-from .job import Job
-from .machine import Machine
-from .timelaw import build_time_law
+from orthoglide.model import kinematics as kin
+from orthoglide.plan import redundancy
+from orthoglide.config.job import Job
+from orthoglide.config.machine import Machine
+from orthoglide.plan.timelaw import build_time_law
 
 CSV_HEADER = ("t", "x", "y", "rho1", "rho2", "rho3", "kappa")
 LIMIT_TOLERANCE = 1e-6      # m: a joint this close to a limit is "on" it

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kinematics as kin
-from .machine import Machine
+from orthoglide.model import kinematics as kin
+from orthoglide.config.machine import Machine
 
 GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from ruckig import InputParameter, Ruckig, RuckigError, Trajectory
 
-from .path import Path
+from orthoglide.model.path import Path
 
 
 @dataclass(frozen=True)

@@ -14,9 +14,9 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
-from . import kinematics as kin
-from .job import STRATEGIES, Job
-from .planner import Plan, PlanError, dynamic_problems, plan_job
+from orthoglide.model import kinematics as kin
+from orthoglide.config.job import STRATEGIES, Job
+from orthoglide.plan.planner import Plan, PlanError, dynamic_problems, plan_job
 
 
 @dataclass(frozen=True)

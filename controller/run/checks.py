@@ -11,12 +11,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.busload import BusLoadError, check_load, csp_payload_sizes, load
+from orthoglide.drivers.busload import BusLoadError, check_load, csp_payload_sizes, load
 
-from . import kinematics as kin
-from . import setpoints as sp
-from .job import Job
-from .planner import PlanError, dynamic_problems, plan_job
+from orthoglide.model import kinematics as kin
+from orthoglide.stream import setpoints as sp
+from orthoglide.config.job import Job
+from orthoglide.plan.planner import PlanError, dynamic_problems, plan_job
 
 
 @dataclass

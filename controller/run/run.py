@@ -27,18 +27,18 @@ from pathlib import Path
 import can
 import numpy as np
 
-from drivers.drive import DriveError, DriveGroup
-from drivers.scaling import to_counts, to_meters
-from drivers.sim_drive import SimulatedDrives
+from orthoglide.drivers.drive import DriveError, DriveGroup
+from orthoglide.drivers.scaling import to_counts, to_meters
+from orthoglide.drivers.sim_drive import SimulatedDrives
 
-from . import setpoints as sp
-from .job import Job
-from .machine import Machine
-from .planner import PlanError, plan_job
-from .preflight import bus_load
-from .runlog import RunLog
-from .scheduler import realtime_restore, realtime_setup
-from .servo import LoopResult, ServoLoop, StopRequest, joint_counts
+from orthoglide.stream import setpoints as sp
+from orthoglide.config.job import Job
+from orthoglide.config.machine import Machine
+from orthoglide.plan.planner import PlanError, plan_job
+from orthoglide.run.checks import bus_load
+from orthoglide.servo.runlog import RunLog
+from orthoglide.servo.clock import realtime_restore, realtime_setup
+from orthoglide.servo.loop import LoopResult, ServoLoop, StopRequest, joint_counts
 
 log = logging.getLogger(__name__)
 

@@ -26,7 +26,7 @@ import logging
 import time
 from dataclasses import asdict
 
-from .scheduler import CycleClock, CycleStats, realtime_restore, realtime_setup
+from orthoglide.servo.clock import CycleClock, CycleStats, realtime_restore, realtime_setup
 
 DEFAULT_PRIORITY = 80
 

@@ -19,14 +19,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers import cia402
-from drivers.drive import DriveError, DriveGroup
-from drivers.scaling import to_counts
+from orthoglide.drivers import cia402
+from orthoglide.drivers.drive import DriveError, DriveGroup
+from orthoglide.drivers.scaling import to_counts
 
-from .machine import Machine
-from .runlog import RunLog
-from .scheduler import CycleClock, CycleStats
-from .setpoints import Setpoints, controlled_stop
+from orthoglide.config.machine import Machine
+from orthoglide.servo.runlog import RunLog
+from orthoglide.servo.clock import CycleClock, CycleStats
+from orthoglide.stream.setpoints import Setpoints, controlled_stop
 
 log = logging.getLogger(__name__)
 

@@ -24,10 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 from ruckig import ControlInterface, InputParameter, Ruckig, RuckigError, Synchronization, Trajectory
 
-from . import kinematics as kin
-from .job import Job
-from .machine import Machine
-from .planner import Plan, PlanError, plan_job
+from orthoglide.model import kinematics as kin
+from orthoglide.config.job import Job
+from orthoglide.config.machine import Machine
+from orthoglide.plan.planner import Plan, PlanError, plan_job
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,1 @@
+"""The orthoglide command line: a thin shell over the stages' Python API."""

@@ -1,0 +1,1 @@
+"""Reports: comparing the redundancy strategies on a job, with figures."""

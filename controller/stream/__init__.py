@@ -1,0 +1,1 @@
+"""The setpoint stream: jerk-limited setpoints from a plan, their validation, and the stop ramp."""
