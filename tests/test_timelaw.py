@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from orthoglide.model.path import Arc, Line, Path
-from orthoglide.plan.timelaw import PathLimits, build_time_law, feed_for_duration, rest_to_rest_duration
+from orthoglide.model.profile import PathLimits, feed_for_duration, rest_to_rest_duration
+from orthoglide.plan.timelaw import build_time_law
 
 LIMITS = PathLimits(max_acceleration=2.0, max_jerk=50.0)
 

@@ -69,7 +69,7 @@ import yaml
 
 from orthoglide.config.yamlfile import ConfigError, Section, read_text
 from orthoglide.model.path import Arc, Line, Segment
-from orthoglide.plan.timelaw import PathLimits
+from orthoglide.model.profile import PathLimits
 
 log = logging.getLogger(__name__)
 

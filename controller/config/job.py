@@ -16,7 +16,7 @@ from pathlib import Path as FilePath
 from orthoglide.config.yamlfile import ConfigError, Section, load_section
 from orthoglide.config.machine import Machine, load_machine
 from orthoglide.model.path import Arc, Line, Path, Segment
-from orthoglide.plan.timelaw import PathLimits, feed_for_duration
+from orthoglide.model.profile import PathLimits, feed_for_duration
 
 STRATEGIES = ("fixed", "least_norm", "optimal", "global")
 

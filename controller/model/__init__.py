@@ -1,1 +1,1 @@
-"""Models: the machine's kinematics and the paths on the work-piece, as maths (no files, no time)."""
+"""Models: the machine's kinematics and the paths on the work-piece, and the jerk-limited move along a path: maths, no files and no bus."""

@@ -12,68 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import InputParameter, Ruckig, RuckigError, Trajectory
+from ruckig import RuckigError, Trajectory
 
 from orthoglide.model.path import Path
-
-
-@dataclass(frozen=True)
-class PathLimits:
-    """Limits of the tool's motion along the path (not the joints')."""
-
-    max_acceleration: float
-    max_jerk: float
-
-
-def _profile(start: float, end: float, v_start: float, v_end: float, feed: float,
-             limits: PathLimits) -> Trajectory:
-    """The time-optimal jerk-limited 1-D move from (start, v_start, 0) to (end, v_end, 0)."""
-    inp = InputParameter(1)
-    inp.current_position = [start]
-    inp.current_velocity = [v_start]
-    inp.current_acceleration = [0.0]
-    inp.target_position = [end]
-    inp.target_velocity = [v_end]
-    inp.target_acceleration = [0.0]
-    inp.max_velocity = [feed]
-    inp.max_acceleration = [limits.max_acceleration]
-    inp.max_jerk = [limits.max_jerk]
-    trajectory = Trajectory(1)
-    Ruckig(1).calculate(inp, trajectory)
-    return trajectory
-
-
-def _monotonic(trajectory: Trajectory) -> bool:
-    """True when the move never runs backwards along the path."""
-    extrema = trajectory.position_extrema[0]
-    start = trajectory.at_time(0.0)[0][0]
-    end = trajectory.at_time(trajectory.duration)[0][0]
-    return extrema.min >= start - 1e-12 and extrema.max <= end + 1e-12
-
-
-def rest_to_rest_duration(length: float, feed: float, limits: PathLimits) -> float:
-    """How long a lone segment of this length takes at this feed, from rest to rest."""
-    return _profile(0.0, length, 0.0, 0.0, feed, limits).duration
-
-
-def feed_for_duration(length: float, duration: float, limits: PathLimits) -> float:
-    """The feed at which a lone segment, from rest to rest, takes exactly `duration`.
-
-    Raises ValueError when even an unbounded feed cannot make it that fast.
-    """
-    fastest = rest_to_rest_duration(length, 1e6, limits)
-    if duration < fastest:
-        raise ValueError(f"cannot be done in {duration:g} s: the path limits need at least {fastest:.4g} s")
-    low, high = length / duration, 1e6        # duration(feed) decreases with the feed
-    for _ in range(200):
-        mid = 0.5 * (low + high)
-        if rest_to_rest_duration(length, mid, limits) > duration:
-            low = mid
-        else:
-            high = mid
-        if high - low <= 1e-13 * high:
-            break
-    return high
+from orthoglide.model.profile import PathLimits, monotonic, profile
 
 
 @dataclass(frozen=True)
@@ -141,7 +83,7 @@ def _move(path: Path, i: int, v_start: float, v_end: float, feed: float,
           limits: PathLimits) -> Trajectory | None:
     """Segment i's move between these joint speeds, or None if it would run backwards."""
     try:
-        move = _profile(path.breaks[i], path.breaks[i + 1], v_start, v_end, feed, limits)
+        move = profile(path.breaks[i], path.breaks[i + 1], v_start, v_end, feed, limits)
     except RuckigError:
         return None
-    return move if _monotonic(move) else None
+    return move if monotonic(move) else None
