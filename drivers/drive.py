@@ -325,6 +325,30 @@ class DriveGroup:
         return tuple(frames.Rpdo1Stream(node_id, targets[:, i], controlword)
                      for i, node_id in enumerate(self.node_ids))
 
+    # ------------------------------------------------------------ what the cyclic loop calls
+    def load(self, target_positions: np.ndarray, controlword: int = ds.CW_ENABLE_OPERATION) -> None:
+        """Encode the RPDO1 frames of (cycles, drives) target counts for `send_cycle` (before the loop)."""
+        self._streams = self.streams(target_positions, controlword)
+
+    def send_cycle(self, row: int) -> None:
+        """One cycle on the bus: every drive's RPDO1 of `row` of the loaded targets, then SYNC."""
+        send = self.bus.send
+        for stream in self._streams:
+            send(stream.frame(row))
+        send(self.sync)
+
+    def reset_feedback(self) -> None:
+        """Count TPDOs from here: call before the loop's first SYNC."""
+        self.feedback.reset()
+
+    def read_feedback(self, received: np.ndarray, statusword: np.ndarray, position: np.ndarray) -> None:
+        """Copy the latest feedback into the caller's arrays (see `Feedback.snapshot`)."""
+        self.feedback.snapshot(received, statusword, position)
+
+    def poll_faults(self, now: float) -> str | None:
+        """The first fault recorded (EMCY, heartbeat lost, NMT state), or None."""
+        return str(self.faults.first) if self.faults.poll(now) else None
+
     def _each(self, *steps, quiet: bool = False) -> None:
         """Every step on every drive, whatever fails; then the first DriveError, unless quiet."""
         errors = []

@@ -12,7 +12,8 @@ import pytest
 from orthoglide.cli.main import main
 from orthoglide.config.job import load_job
 from orthoglide.run.run import RunFailed, home_counts_of, run_job
-from orthoglide.stream.setpoints import controlled_stop
+from orthoglide.stream.stop import controlled_stop
+from orthoglide.stream.validate import decode, encode
 from orthoglide.drivers.sim_drive import SimulatedDrives
 
 from conftest import PAPER_JOB
@@ -131,11 +132,11 @@ def test_ctrl_c_mid_run_ends_in_a_controlled_stop_within_the_limits(short_job, t
     frames = read_frames(tmp_path)
     sent = rpdo_targets(frames, NODES)
     cpm = np.array([d.counts_per_meter for d in machine.drives])
-    position = sent / cpm
+    position = decode(machine, sent)
     stop = result.loop.stop_cycle
     assert 100 < stop < len(result.stream.position) - 100
     # the targets before the stop are the validated stream; after it, a ramp to rest
-    expected = np.round(result.stream.position[:stop] * cpm)
+    expected = encode(machine, result.stream.position[:stop])
     np.testing.assert_array_equal(sent[:stop], expected)
     dt = machine.motion.cycle_time
     for order, limit in ((1, machine.max_velocity), (2, machine.max_acceleration), (3, machine.max_jerk)):
@@ -146,7 +147,7 @@ def test_ctrl_c_mid_run_ends_in_a_controlled_stop_within_the_limits(short_job, t
     np.testing.assert_array_equal(sent[-1], sent[-2])                 # at rest at the end
     ramp = controlled_stop(machine, result.stream.position[stop - 1], result.stream.velocity[stop - 1],
                            result.stream.acceleration[stop - 1])
-    np.testing.assert_array_equal(sent[stop:stop + len(ramp)], np.round(ramp * cpm))
+    np.testing.assert_array_equal(sent[stop:stop + len(ramp)], encode(machine, ramp))
 
 
 def test_the_log_is_on_disk_while_the_job_runs(short_job, tmp_path, request):

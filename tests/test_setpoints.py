@@ -5,7 +5,10 @@ import numpy as np
 import pytest
 
 from orthoglide.model import kinematics as kin
+from orthoglide.run.checks import slowed_stream
 from orthoglide.stream import setpoints as sp
+from orthoglide.stream.stop import controlled_stop
+from orthoglide.stream.validate import validate
 from orthoglide.cli.main import main
 from orthoglide.config.job import load_job
 from orthoglide.plan.planner import plan_job
@@ -20,7 +23,7 @@ def job():
 
 @pytest.fixture(scope="module")
 def stream(job):
-    return sp.generate(job, job.machine.home)
+    return slowed_stream(job, job.machine.home, plan_job(job))
 
 
 def read_setpoints(path):
@@ -51,7 +54,7 @@ def test_written_setpoints_respect_every_limit_by_finite_differences(job, tmp_pa
 
 
 def test_paper_job_duration_stretch_and_path_deviation(job, stream):
-    report = sp.validate(stream, job.machine)
+    report = validate(stream, job.machine)
     assert stream.stretch < 0.01
     assert report.path_deviation < 10e-6
     assert stream.path_start > 0                         # an approach from home came first
@@ -78,7 +81,7 @@ def test_tool_follows_the_path_between_waypoints(job, stream):
 def test_controlled_stop_from_mid_job_is_within_limits_and_synchronised(job, stream, fraction):
     m = job.machine
     i = int(fraction * (len(stream.position) - 1))
-    ramp = sp.controlled_stop(m, stream.position[i], stream.velocity[i], stream.acceleration[i])
+    ramp = controlled_stop(m, stream.position[i], stream.velocity[i], stream.acceleration[i])
     # the stream up to i, then the ramp, then standing still: limits hold across the join
     joined = np.concatenate([stream.position[max(0, i - 3):i + 1], ramp, ramp[-1:].repeat(3, axis=0)])
     v, a, j = fd_peaks(joined, m.motion.cycle_time)
@@ -96,7 +99,7 @@ def test_controlled_stop_from_mid_job_is_within_limits_and_synchronised(job, str
 
 def test_controlled_stop_reaches_rest(job, stream):
     i = len(stream.position) // 2
-    ramp = sp.controlled_stop(job.machine, stream.position[i], stream.velocity[i], stream.acceleration[i])
+    ramp = controlled_stop(job.machine, stream.position[i], stream.velocity[i], stream.acceleration[i])
     np.testing.assert_allclose(ramp[-1], ramp[-2], atol=1e-9)
     assert np.linalg.norm(ramp[-1] - stream.position[i]) > 1e-5   # it was moving: it brakes over a distance
 
@@ -110,8 +113,8 @@ def tight_job(job_files, velocity):
 def test_too_tight_limits_slow_the_whole_job_down_consistently(job_files):
     job = tight_job(job_files, 0.1)
     fast = plan_job(job)
-    stream = sp.generate(job, None)
-    report = sp.validate(stream, job.machine)
+    stream = slowed_stream(job, None, fast)
+    report = validate(stream, job.machine)
     assert stream.time_scale > 1.3 and stream.stretch > 0.3
     assert stream.path_duration == pytest.approx(fast.t[-1] * stream.time_scale, abs=job.machine.motion.cycle_time)
     assert report.velocity[2] <= 1.0 + 1e-9
@@ -123,7 +126,7 @@ def test_too_tight_limits_slow_the_whole_job_down_consistently(job_files):
 def test_limits_far_too_tight_are_refused_with_a_clear_message(job_files, capsys):
     job = tight_job(job_files, 0.01)
     with pytest.raises(sp.SetpointError, match="times slower"):
-        sp.generate(job, None)
+        slowed_stream(job, None, plan_job(job))
     assert main(["setpoints", job.file]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "lower the feed" in err[0]
@@ -134,7 +137,7 @@ def test_validation_refuses_a_setpoint_outside_the_joint_limits(job, stream):
     bad[5000, 1] = job.machine.joints[1].max + 1e-6
     broken = dataclasses.replace(stream, position=bad)
     with pytest.raises(sp.SetpointError, match=r"t = 5.0000 s \(cycle 5000\), slider_a: position"):
-        sp.validate(broken, job.machine)
+        validate(broken, job.machine)
 
 
 def test_validation_refuses_a_jerk_spike(job, stream):
@@ -142,7 +145,7 @@ def test_validation_refuses_a_jerk_spike(job, stream):
     bad[6000, 0] += 2e-7          # 0.2 um: a step no servo should see; jerk 2e-7/1e-9 = 200 m/s^3
     broken = dataclasses.replace(stream, position=bad)
     with pytest.raises(sp.SetpointError, match=r"table: jerk"):
-        sp.validate(broken, job.machine)
+        validate(broken, job.machine)
 
 
 def test_validation_refuses_a_path_deviation(job, stream):
@@ -150,10 +153,10 @@ def test_validation_refuses_a_path_deviation(job, stream):
     bad[:, 2] += 20e-6                                    # a constant offset: smooth, but off the path
     broken = dataclasses.replace(stream, position=bad)
     with pytest.raises(sp.SetpointError, match="path deviation"):
-        sp.validate(broken, job.machine)
+        validate(broken, job.machine)
 
 
 def test_no_approach_when_the_machine_is_already_at_the_first_pose(job):
     plan = plan_job(job)
-    stream = sp.generate(job, plan.rho[0], plan)
+    stream = sp.generate(plan, job.machine, plan.rho[0])
     assert stream.path_start == 0 and len(stream.position) == len(plan.t)

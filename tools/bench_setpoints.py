@@ -13,6 +13,7 @@ import sys
 import time
 
 from orthoglide.stream import setpoints
+from orthoglide.stream.validate import validate
 from orthoglide.data import shipped
 from orthoglide.config.job import load_job
 from orthoglide.plan.planner import plan_job
@@ -33,8 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     job = load_job(shipped("jobs/paper-circle.yaml"))
     plan = plan_job(job)
-    seconds, stream = best_of(args.repeat, lambda: setpoints.generate(job, job.machine.home, plan))
-    check, _ = best_of(args.repeat, lambda: setpoints.validate(stream, job.machine))
+    seconds, stream = best_of(args.repeat, lambda: setpoints.generate(plan, job.machine, job.machine.home))
+    check, _ = best_of(args.repeat, lambda: validate(stream, job.machine))
     motion = stream.t[-1]
     cycles = len(stream.position)
     print(f"paper job ({plan.strategy}), {cycles} cycles of {job.machine.motion.cycle_time * 1e3:g} ms "

@@ -90,13 +90,15 @@ def _start_pose(args, job):
 
 
 def _setpoints(args, job):
-    from orthoglide.stream import setpoints
+    from orthoglide.run.checks import slowed_stream
+    from orthoglide.stream.setpoints import SetpointError
+    from orthoglide.stream.validate import validate
 
     try:
         plan = plan_job(job, args.strategy)
-        stream = setpoints.generate(job, _start_pose(args, job), plan)
-        report = setpoints.validate(stream, job.machine)
-    except (PlanError, setpoints.SetpointError) as exc:
+        stream = slowed_stream(job, _start_pose(args, job), plan)
+        report = validate(stream, job.machine)
+    except (PlanError, SetpointError) as exc:
         raise UserError(f"{args.job}: {exc}") from None
     return stream, report
 
@@ -111,7 +113,7 @@ def print_stream_report(job, stream, report) -> None:
     print(f"peak use of the limits   {'  '.join(f'{j.name:>9}' for j in machine.joints)}")
     for name, values in (("velocity", report.velocity), ("acceleration", report.acceleration), ("jerk", report.jerk)):
         print(f"  {name:<22} {'  '.join(f'{100 * v:8.1f}%' for v in values)}")
-    print(f"largest path deviation: {report.path_deviation * 1e6:.3f} um "
+    print(f"largest path deviation: {report.path_deviation * 1e6:.3f} um as encoded "
           f"(path_tolerance {machine.motion.path_tolerance * 1e6:g} um)")
 
 
@@ -156,6 +158,7 @@ def cmd_run(args) -> int:
     from datetime import datetime
 
     from orthoglide.run.run import RunFailed, RunRefused, run_job
+    from orthoglide.servo.loop import Outcome
 
     job = _job(args)
     bus = job.machine.bus
@@ -195,7 +198,7 @@ def cmd_run(args) -> int:
     print("worst following error: " + ", ".join(f"{j.name} {1e3 * e:.3f} mm"
                                                  for j, e in zip(job.machine.joints, loop.worst_following_error)))
     print(f"log: {result.log_dir}")
-    return 130 if loop.outcome == "stopped" else 0
+    return 130 if loop.outcome is Outcome.STOPPED else 0
 
 
 def cmd_sim_drives(args) -> int:

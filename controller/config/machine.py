@@ -97,6 +97,11 @@ class Machine:
     def max_jerk(self) -> np.ndarray:
         return np.array([j.max_jerk for j in self.joints])
 
+    @property
+    def limits(self) -> np.ndarray:
+        """(3, 3): max velocity, acceleration and jerk (rows) of each joint (columns)."""
+        return np.array([self.max_velocity, self.max_acceleration, self.max_jerk])
+
 
 def _axis(section: Section, key: str) -> tuple[np.ndarray, np.ndarray]:
     axis = section.section(key)

@@ -16,6 +16,7 @@ from pathlib import Path as FilePath
 import numpy as np
 
 from orthoglide.model import kinematics as kin
+from orthoglide.model.differences import ORDERS, UNITS, differences
 from orthoglide.plan import redundancy
 from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
@@ -148,14 +149,16 @@ def _check_poses(machine: Machine, t: np.ndarray, xy: np.ndarray, rho: np.ndarra
 def dynamic_problems(plan: Plan, machine: Machine) -> list[str]:
     """Axes whose velocity or acceleration (finite differences of the plan) exceed their limits."""
     problems = []
-    velocity = np.gradient(plan.rho, plan.t, axis=0)
-    acceleration = np.gradient(velocity, plan.t, axis=0)
-    for axis, joint in enumerate(machine.joints):
-        for what, values, limit, unit in (("velocity", velocity, joint.max_velocity, "m/s"),
-                                          ("acceleration", acceleration, joint.max_acceleration, "m/s^2")):
-            i = int(np.argmax(np.abs(values[:, axis])))
-            if abs(values[i, axis]) > limit * (1 + 1e-9):
-                problems.append(f"{joint.name} {what} {abs(values[i, axis]):.4g} {unit} at t = {plan.t[i]:.4f} s "
+    dt = plan.t[1] - plan.t[0] if len(plan.t) > 1 else 1.0
+    for order, (what, unit) in enumerate(zip(ORDERS[:2], UNITS[:2]), start=1):
+        if len(plan.t) <= order:
+            continue
+        rates = np.abs(differences(plan.rho, dt, order))
+        for axis, joint in enumerate(machine.joints):
+            limit = machine.limits[order - 1, axis]
+            i = int(np.argmax(rates[:, axis]))
+            if rates[i, axis] > limit * (1 + 1e-9):
+                problems.append(f"{joint.name} {what} {rates[i, axis]:.4g} {unit} at t = {plan.t[i + order]:.4f} s "
                                 f"exceeds its limit {limit:g} {unit}")
     return problems
 

@@ -1,31 +1,40 @@
-"""The pre-flight check: everything about a job that can be known without touching a bus.
+"""The pre-run checks: everything about a job that can be known without touching a bus.
 
-It runs the same stages as `run` (plan, setpoints, validation, bus load) and gathers
-what each measured, so that a person sees the whole picture and every problem at once.
-`run` refuses a job for exactly the problems listed here.
+One list, which `orthoglide check` prints and `orthoglide run` obeys (before any bus is
+opened, and again from the drives' actual positions before any drive is enabled), so
+that the two can never disagree: `run` refuses a job for exactly the problems listed
+here. It runs the stages in order (plan, setpoints, validation of the encoded targets,
+the drives' configuration, bus load) and gathers what each measured, so that a person
+sees the whole picture and every problem at once.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from orthoglide.drivers.busload import BusLoadError, check_load, csp_payload_sizes, load
-
-from orthoglide.model import kinematics as kin
-from orthoglide.stream import setpoints as sp
 from orthoglide.config.job import Job
-from orthoglide.plan.planner import PlanError, dynamic_problems, plan_job
+from orthoglide.drivers.busload import BusLoadError, check_load, csp_payload_sizes, load
+from orthoglide.drivers.drive import csp_configuration
+from orthoglide.model import kinematics as kin
+from orthoglide.plan.planner import Plan, PlanError, dynamic_problems, plan_job
+from orthoglide.stream import setpoints as sp
+from orthoglide.stream.validate import StreamReport, validate
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
 class PreflightReport:
-    """Labelled figures in the order they were measured, and the problems found."""
+    """Labelled figures in the order they were measured, the problems found, and what passed."""
 
     facts: list[tuple[str, str]] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    plan: Plan | None = None
     stream: sp.Setpoints | None = None
+    validation: StreamReport | None = None      # with the targets, in counts, exactly as they will be sent
 
     @property
     def ok(self) -> bool:
@@ -35,13 +44,37 @@ class PreflightReport:
         self.facts.append((label, value))
 
 
+def slowed_stream(job: Job, start_pose: np.ndarray | None, plan: Plan) -> sp.Setpoints:
+    """The setpoint stream of the job, planned again slower (every axis together) until it keeps time.
+
+    The setpoint stage never re-plans; this is where the job's owner does, up to
+    `MAX_TIME_SCALE` times slower than the job's own feeds, beyond which it is refused.
+    """
+    planned_duration = float(plan.t[-1])
+    scale, needed = 1.0, sp.needed_time_scale(plan, job.machine)
+    while True:
+        if needed > 1.0 + 1e-12:
+            scale *= needed * 1.02
+            if scale > sp.MAX_TIME_SCALE:
+                raise sp.SetpointError(f"the job needs to run more than {sp.MAX_TIME_SCALE:g} times slower than "
+                                       f"planned to fit the joints' limits; lower the feed or the path's duration")
+            log.info("slowing the job down: time scale %.4f", scale)
+            plan = plan_job(job, plan.strategy, time_scale=scale)
+        try:
+            return sp.generate(plan, job.machine, start_pose, time_scale=scale, planned_duration=planned_duration)
+        except sp.Stretched as exc:
+            log.info("%s", exc)
+            needed = exc.needed
+
+
 def bus_load(job: Job) -> float:
     """The worst-case load of the cyclic frames; raises `BusLoadError` above the ceiling."""
     bus, cycle = job.machine.bus, job.machine.motion.cycle_time
     return check_load(csp_payload_sizes(len(job.machine.drives)), bus.bitrate, cycle, bus.load_ceiling)
 
 
-def check_job(job: Job, start_pose: np.ndarray | None) -> PreflightReport:
+def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None) -> PreflightReport:
+    """Every pre-run check of the job, with the approach from `start_pose`; `plan` if already made."""
     machine = job.machine
     report = PreflightReport()
     kinds = {}
@@ -53,40 +86,26 @@ def check_job(job: Job, start_pose: np.ndarray | None) -> PreflightReport:
     report.add("path length", f"{job.path.length:.4f} m")
     report.add("strategy", job.strategy)
     try:
-        plan = plan_job(job)
+        plan = plan or plan_job(job)
     except PlanError as exc:
         report.problems.append(str(exc))
-        plan = None
-    if plan is not None:
-        report.add("path duration", f"{plan.t[-1]:.3f} s at the job's feeds")
-        worst = plan.worst
-        report.add("kappa", f"max {plan.kappa[worst]:.4f} at t = {plan.t[worst]:.3f} s "
-                            f"({plan.xy[worst, 0]:.4f}, {plan.xy[worst, 1]:.4f}) m, mean {plan.kappa.mean():.4f}")
-        for axis, joint in enumerate(machine.joints):
-            low = plan.rho[:, axis].min() - joint.min
-            high = joint.max - plan.rho[:, axis].max()
-            report.add(f"{joint.name} travel", f"{plan.rho[:, axis].min():.4f} .. {plan.rho[:, axis].max():.4f} m, "
-                                               f"margins {low * 1e3:.1f} / {high * 1e3:.1f} mm")
-        parallel, serial = kin.singularity_distances(machine.geometry, plan.xy, plan.rho)
-        report.add("singularity margins", f"parallel {parallel.min():.3f}, serial {serial.min():.3f} "
-                                          f"(refused below {machine.motion.singularity_margin:g})")
-        for problem in dynamic_problems(plan, machine):
-            report.add("note", f"the plan itself: {problem} (the setpoint stage slows the job down)")
+    else:
+        report.plan = plan
+        _plan_facts(report, job, plan)
         try:
-            stream = sp.generate(job, start_pose, plan)
-            stream_report = sp.validate(stream, machine)
+            stream = slowed_stream(job, start_pose, plan)
+            validation = validate(stream, machine)
         except (sp.SetpointError, PlanError) as exc:
             report.problems.append(str(exc))
         else:
-            report.stream = stream
-            report.add("setpoints", f"{len(stream.position)} cycles of {machine.motion.cycle_time * 1e3:g} ms, "
-                                    f"approach {stream.path_start * machine.motion.cycle_time:.3f} s, "
-                                    f"stretch {stream.stretch * 100:.3f} %")
-            for name, values in (("velocity", stream_report.velocity), ("acceleration", stream_report.acceleration),
-                                 ("jerk", stream_report.jerk)):
-                report.add(f"peak {name}", ", ".join(f"{j.name} {100 * v:.1f} %" for j, v in zip(machine.joints, values)))
-            report.add("path deviation", f"{stream_report.path_deviation * 1e6:.3f} um "
-                                         f"(tolerance {machine.motion.path_tolerance * 1e6:g} um)")
+            report.stream, report.validation = stream, validation
+            _stream_facts(report, job, stream, validation)
+    for drive in machine.drives:
+        try:
+            csp_configuration(drive.node_id, machine.motion.cycle_time, machine.bus.heartbeat_period,
+                              int(round(drive.following_error * drive.counts_per_meter)))
+        except ValueError as exc:
+            report.problems.append(f"drive {drive.node_id} ({drive.name}) cannot be configured: {exc}")
     sizes = csp_payload_sizes(len(machine.drives))
     fraction = load(sizes, machine.bus.bitrate, machine.motion.cycle_time)
     report.add("bus load", f"{fraction * 100:.1f} % worst case at {machine.bus.bitrate / 1000:g} kbit/s "
@@ -96,3 +115,35 @@ def check_job(job: Job, start_pose: np.ndarray | None) -> PreflightReport:
     except BusLoadError as exc:
         report.problems.append(str(exc))
     return report
+
+
+def _plan_facts(report: PreflightReport, job: Job, plan: Plan) -> None:
+    machine = job.machine
+    report.add("path duration", f"{plan.t[-1]:.3f} s at the job's feeds")
+    worst = plan.worst
+    report.add("kappa", f"max {plan.kappa[worst]:.4f} at t = {plan.t[worst]:.3f} s "
+                        f"({plan.xy[worst, 0]:.4f}, {plan.xy[worst, 1]:.4f}) m, mean {plan.kappa.mean():.4f}")
+    for axis, joint in enumerate(machine.joints):
+        low = plan.rho[:, axis].min() - joint.min
+        high = joint.max - plan.rho[:, axis].max()
+        report.add(f"{joint.name} travel", f"{plan.rho[:, axis].min():.4f} .. {plan.rho[:, axis].max():.4f} m, "
+                                           f"margins {low * 1e3:.1f} / {high * 1e3:.1f} mm")
+    parallel, serial = kin.singularity_distances(machine.geometry, plan.xy, plan.rho)
+    report.add("singularity margins", f"parallel {parallel.min():.3f}, serial {serial.min():.3f} "
+                                      f"(refused below {machine.motion.singularity_margin:g})")
+    for problem in dynamic_problems(plan, machine):
+        report.add("note", f"the plan itself: {problem} (the setpoint stage slows the job down)")
+
+
+def _stream_facts(report: PreflightReport, job: Job, stream: sp.Setpoints, validation: StreamReport) -> None:
+    machine = job.machine
+    report.add("setpoints", f"{len(stream.position)} cycles of {machine.motion.cycle_time * 1e3:g} ms, "
+                            f"approach {stream.path_start * machine.motion.cycle_time:.3f} s, "
+                            f"stretch {stream.stretch * 100:.3f} %")
+    for name, values in (("velocity", validation.velocity), ("acceleration", validation.acceleration),
+                         ("jerk", validation.jerk)):
+        report.add(f"peak {name}", ", ".join(f"{j.name} {100 * v:.1f} %" for j, v in zip(machine.joints, values)))
+    report.add("path deviation", f"{validation.path_deviation * 1e6:.3f} um as encoded "
+                                 f"(tolerance {machine.motion.path_tolerance * 1e6:g} um)")
+    report.add("encoding", ", ".join(f"{d.name} {1e9 / d.counts_per_meter:.3g} nm" for d in machine.drives)
+               + " per count")

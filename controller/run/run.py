@@ -1,11 +1,11 @@
 """Running a job on the machine: validate it whole, bring the drives up, stream, bring them down.
 
 The order is the safety argument:
-  1. the job is planned and its setpoint stream validated from the machine's home pose,
-     and the bus load checked, before any bus is opened;
+  1. every pre-run check (`orthoglide.run.checks`, the list `orthoglide check` prints)
+     passes from the machine's home pose before any bus is opened;
   2. the drives are reset and configured (nothing enabled), their actual positions read;
-  3. the stream is generated and validated again from those positions (only the approach
-     move differs), and encoded, every target checked against the joint limits once more;
+  3. the checks run again from those positions (only the approach move differs), and
+     the targets they validated, in counts, are the ones the loop sends;
   4. only then are the drives enabled and the servo loop started;
   5. whatever happens, the drives are disabled and the run log is closed.
 
@@ -20,27 +20,33 @@ import gc
 import logging
 import signal
 import sys
-from contextlib import ExitStack
+import threading
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import can
 import numpy as np
 
-from orthoglide.drivers.drive import DriveError, DriveGroup
-from orthoglide.drivers.scaling import to_counts, to_meters
-from orthoglide.drivers.sim_drive import SimulatedDrives
-
-from orthoglide.stream import setpoints as sp
 from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
-from orthoglide.plan.planner import PlanError, plan_job
-from orthoglide.run.checks import bus_load
-from orthoglide.servo.runlog import RunLog
+from orthoglide.drivers.drive import DriveError, DriveGroup
+from orthoglide.drivers.sim_drive import SimulatedDrives
+from orthoglide.run.checks import check_job
 from orthoglide.servo.clock import realtime_restore, realtime_setup
-from orthoglide.servo.loop import LoopResult, ServoLoop, StopRequest, joint_counts
+from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome, ServoLoop, StopRequest
+from orthoglide.servo.runlog import RunLog
+from orthoglide.servo.state import CycleRecords, Watch
+from orthoglide.stream import setpoints as sp
+from orthoglide.stream.stop import controlled_stop
+from orthoglide.stream.validate import decode, encode
 
 log = logging.getLogger(__name__)
+
+HOLD_CYCLES = 20              # cycles the final position is held before the drives are disabled
+PROGRESS_PERIOD = 0.25        # s between two calls of the progress callback
+LATE_THRESHOLD = 0.1          # of a cycle: a release later than this is late (as the cycle clock counts)
 
 
 class RunRefused(Exception):
@@ -58,16 +64,7 @@ class RunResult:
     log_dir: Path
 
 
-def validated_stream(job: Job, start_pose: np.ndarray | None, plan=None) -> sp.Setpoints:
-    """Plan, generate and validate; `RunRefused` with the reason when anything fails."""
-    try:
-        plan = plan or plan_job(job)
-        stream = sp.generate(job, start_pose, plan)
-        sp.validate(stream, job.machine)
-        joint_counts(job.machine, stream.position)
-    except (PlanError, sp.SetpointError, ValueError) as exc:
-        raise RunRefused(str(exc)) from None
-    return stream
+Progress = Callable[[int, int, np.ndarray, int, int], None]   # (cycles, total, worst error m, late, missed)
 
 
 def home_counts_of(machine: Machine, pose: np.ndarray | None = None) -> list[int]:
@@ -75,37 +72,34 @@ def home_counts_of(machine: Machine, pose: np.ndarray | None = None) -> list[int
     pose = machine.home if pose is None else pose
     if pose is None:
         pose = (machine.lower + machine.upper) / 2
-    return [int(to_counts(pose[axis], d.counts_per_meter, d.sign, d.offset))
-            for axis, d in enumerate(machine.drives)]
+    return [int(c) for c in encode(machine, np.asarray(pose, dtype=float)[None])[0]]
 
 
-def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, progress=None,
+def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, progress: Progress | None = None,
             realtime: bool = True, simulated: SimulatedDrives | None = None) -> RunResult:
     """Run the job; `RunRefused` before anything moves, `RunFailed` on a fault.
 
     On the virtual bus the simulated drives are started here, unless the caller passes
-    its own started `simulated` drives (tests do, to inject faults).
+    its own started `simulated` drives (tests do, to inject faults). `progress` is called
+    from a thread of its own about every `PROGRESS_PERIOD` while the loop runs.
     """
     machine = job.machine
-    try:
-        bus_load(job)
-    except ValueError as exc:
-        raise RunRefused(str(exc)) from None
-    try:
-        plan = plan_job(job)
-    except PlanError as exc:
-        raise RunRefused(str(exc)) from None
-    validated_stream(job, machine.home, plan)                    # 1: before any bus is opened
+    report = check_job(job, machine.home)                         # 1: before any bus is opened
+    if not report.ok:
+        raise RunRefused("; ".join(report.problems))
+    plan = report.plan
     stop = StopRequest()
     log_dir = Path(log_dir)
+    records = CycleRecords(_capacity(job, plan))
     with ExitStack() as stack:
-        runlog = RunLog(log_dir, capacity=_capacity(job, plan))
+        runlog = RunLog(log_dir, records)
         summary = {"job": job.file, "machine": machine.file, "bus": {"interface": interface, "channel": channel},
-                   "outcome": "refused", "reason": "the run did not start"}
+                   "outcome": Outcome.REFUSED.value, "reason": "the run did not start"}
         stack.callback(lambda: runlog.close(summary))
         if interface == "virtual" and simulated is None:
             drives = SimulatedDrives(interface, channel, [d.node_id for d in machine.drives],
-                                     positions=home_counts_of(machine, machine.home if machine.home is not None else plan.rho[0]))
+                                     positions=home_counts_of(machine, machine.home if machine.home is not None
+                                                              else plan.rho[0]))
             drives.start()
             stack.callback(drives.stop)
         runlog.start_capture(interface, channel)
@@ -119,60 +113,103 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         try:
             counts = group.configure()                            # 2: nothing enabled yet
         except DriveError as exc:
-            summary.update(outcome="fault", reason=str(exc))
+            summary.update(outcome=Outcome.FAULT.value, reason=str(exc))
             raise RunFailed(str(exc)) from None
-        pose = np.array([float(to_meters(c, d.counts_per_meter, d.sign, d.offset))
-                         for c, d in zip(counts, machine.drives)])
+        pose = decode(machine, counts[None])[0]
         summary["start_pose"] = pose
-        try:
-            stream = validated_stream(job, pose, plan)            # 3: from where the drives are
-        except RunRefused as exc:
-            summary.update(reason=f"refused from the drives' positions: {exc}")
+        report = check_job(job, pose, plan)                       # 3: from where the drives are
+        if not report.ok or np.any(report.validation.targets[0] != counts):
+            problems = report.problems or [f"first targets {report.validation.targets[0].tolist()} differ from "
+                                           f"the drives' positions {counts.tolist()}"]
+            summary.update(reason=f"refused from the drives' positions: {'; '.join(problems)}")
             group.bring_down()
-            raise
-        loop = ServoLoop(group, machine, stream, runlog, stop, progress)
-        targets = loop.targets[:len(stream.position)]
+            raise RunRefused(f"from the drives' positions: {'; '.join(problems)}")
+        stream, targets = report.stream, report.validation.targets
         runlog.write_setpoints(stream.t, stream.position, targets)
         runlog.start()                                            # feedback flushed as it comes
-        if np.any(targets[0] != counts):
-            # the approach starts at the positions read: the first target must equal them
-            raise RunRefused(f"first targets {targets[0].tolist()} differ from the drives' {counts.tolist()}")
+        loop = ServoLoop(group, np.concatenate([targets, np.repeat(targets[-1:], HOLD_CYCLES, axis=0)]),
+                         machine.motion.cycle_time, _axis_checks(machine), records, stop,
+                         lambda row: stop_targets(machine, stream, row))
         stack.enter_context(_signals(stop))
         try:
             group.enable(counts)                                  # 4
         except DriveError as exc:
-            summary.update(outcome="fault", reason=str(exc))
+            summary.update(outcome=Outcome.FAULT.value, reason=str(exc))
             raise RunFailed(str(exc)) from None
-        status = realtime_setup() if realtime else None
-        interval = sys.getswitchinterval()
-        sys.setswitchinterval(0.0002)       # bus threads get the GIL back within 0.2 ms
-        gc.collect()
-        gc.disable()                        # no collector pause in the middle of the job
-        try:
+        with _realtime(realtime), _reporting(progress, records, len(targets) + HOLD_CYCLES, machine):
             result = loop.run()
-        finally:
-            gc.enable()
-            sys.setswitchinterval(interval)
-            if status is not None:
-                realtime_restore(status)
         try:
             group.bring_down()                                    # 5
         except DriveError as exc:
             log.error("bring-down: %s", exc)
-        summary.update(outcome=result.outcome, reason=result.reason, cycles=result.cycles,
+        summary.update(outcome=result.outcome.value, reason=result.reason, cycles=result.cycles,
                        stop_cycle=result.stop_cycle, path_start_cycle=stream.path_start,
                        stream_cycles=len(stream.position), time_scale=stream.time_scale,
                        worst_following_error_m=result.worst_following_error, timing=result.timing,
                        faults=[str(f) for f in group.faults.log])
-    if result.outcome == "fault":
+    if result.outcome is Outcome.FAULT:
         raise RunFailed(result.reason)
     return RunResult(result, stream, log_dir)
+
+
+def stop_targets(machine: Machine, stream: sp.Setpoints, row: int) -> np.ndarray:
+    """The controlled stop from the state of stream row `row` (clamped to the stream), then a hold: counts."""
+    last = min(max(row, 0), len(stream.position) - 1)
+    ramp = controlled_stop(machine, stream.position[last], stream.velocity[last], stream.acceleration[last])
+    log.info("controlled stop from stream row %d: %d cycles of ramp", last, len(ramp))
+    counts = encode(machine, ramp)
+    return np.concatenate([counts, np.repeat(counts[-1:], HOLD_CYCLES, axis=0)])
+
+
+def _axis_checks(machine: Machine) -> AxisChecks:
+    return AxisChecks(tuple(j.name for j in machine.joints), np.array([d.counts_per_meter for d in machine.drives]),
+                      np.array([d.following_error for d in machine.drives]), machine.bus.feedback_timeout_cycles)
 
 
 def _capacity(job: Job, plan) -> int:
     """Log rows for the longest the run can take: the path, an approach and a stop."""
     cycle = job.machine.motion.cycle_time
     return int((plan.t[-1] * sp.MAX_TIME_SCALE + 60.0) / cycle)
+
+
+@contextmanager
+def _realtime(wanted: bool):
+    """SCHED_FIFO and locked memory if `wanted`, the GIL handed over quickly, no collector pauses."""
+    status = realtime_setup() if wanted else None
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.0002)       # bus threads get the GIL back within 0.2 ms
+    gc.collect()
+    gc.disable()                        # no collector pause in the middle of the job
+    try:
+        yield
+    finally:
+        gc.enable()
+        sys.setswitchinterval(interval)
+        if status is not None:
+            realtime_restore(status)
+
+
+@contextmanager
+def _reporting(progress: Progress | None, records: CycleRecords, total: int, machine: Machine):
+    """Call `progress` from a thread of its own while the loop runs, reading what it published."""
+    if progress is None:
+        yield
+        return
+    done = threading.Event()
+    watch = Watch(records, LATE_THRESHOLD * machine.motion.cycle_time * 1e6)
+
+    def report() -> None:
+        while not done.wait(PROGRESS_PERIOD):
+            watch.update()
+            progress(watch.cycles, total, watch.worst, watch.late, watch.missed)
+
+    thread = threading.Thread(target=report, name="progress", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
 
 
 class _signals:

@@ -209,6 +209,11 @@ class CycleClock:
         return self._index
 
     @property
+    def last_lateness_ns(self) -> int:
+        """How late the last release was, against the deadline it was waiting for."""
+        return int(self._lateness[(self._cycles - 1) % self.capacity])
+
+    @property
     def skipped(self) -> int:
         """Deadlines skipped just before the last release (0 when it was on time)."""
         return self._skipped

@@ -1,43 +1,55 @@
-"""The servo cycle: stream a validated setpoint stream to the drives, one cycle at a time.
+"""The servo cycle: stream validated drive targets to the drives, one cycle at a time.
 
-Each cycle (on the `CycleClock`'s absolute grid) sends the three pre-encoded RPDOs and
-then SYNC, and checks what the drives said about the cycles before: faults (EMCY, lost
-heartbeat, a FAULT statusword), feedback missing for `feedback_timeout_cycles`, and
-each axis's following error against the target it was following. The per-cycle path
-only indexes arrays prepared before the job.
+Each cycle (on the `CycleClock`'s absolute grid) sends the drives' targets and SYNC,
+then checks what the drives said about the cycles before: faults (EMCY, lost
+heartbeat, a FAULT statusword), feedback missing for `feedback_timeout` cycles, and
+each axis's following error against the target it was following. It publishes one
+record per cycle (`CycleRecords`) and nothing else: no planning, no printing, no file.
+The per-cycle path only indexes arrays prepared before the job.
+
+What the loop is given, and by whom: the targets in counts, validated whole by the
+stream stage; the drives, as an object with `load`, `send_cycle`, `reset_feedback`,
+`read_feedback`, `poll_faults`, `quick_stop` and `node_ids` (`orthoglide.drivers.drive.DriveGroup`);
+the place to publish its records; a `StopRequest` it polls; and `stop_targets(row)`,
+which gives the controlled stop's targets (counts) from the state of a row.
 
 Stopping: a stop request (Ctrl-C, SIGTERM) replaces the rest of the stream by the
-controlled stop ramp from the state last commanded, then the drives are disabled. A
-fault stops at once: no more RPDOs, every drive quick-stopped by SDO, then disabled.
+stop's targets from the row last sent. A fault stops at once: no more frames, every
+drive quick-stopped by SDO; the caller disables them.
 """
 
 from __future__ import annotations
 
+import enum
 import logging
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from orthoglide.drivers import cia402
-from orthoglide.drivers.drive import DriveError, DriveGroup
-from orthoglide.drivers.scaling import to_counts
-
-from orthoglide.config.machine import Machine
-from orthoglide.servo.runlog import RunLog
+from orthoglide.drivers.drive import DriveError
 from orthoglide.servo.clock import CycleClock, CycleStats
-from orthoglide.stream.setpoints import Setpoints, controlled_stop
+from orthoglide.servo.state import ACTUAL, FOLLOWING_ERROR, GRID, LATENESS, SENT, STATUS, CycleRecords
 
 log = logging.getLogger(__name__)
 
-HOLD_CYCLES = 20              # cycles the final position is held before the drives are disabled
+
+class Outcome(enum.StrEnum):
+    """How a run ended; the value is what the run log's summary says."""
+
+    COMPLETED = "completed"     # the stream ran to its end
+    STOPPED = "stopped"         # on request, by the controlled stop
+    FAULT = "fault"             # a drive or the loop failed; every drive was stopped
+    REFUSED = "refused"         # nothing was enabled: the job or the drives were refused
 
 
 @dataclass(frozen=True)
 class LoopResult:
-    outcome: str              # 'completed', 'stopped' (on request) or 'fault'
+    outcome: Outcome
     reason: str
-    cycles: int               # cycles run: each sent the RPDOs and one SYNC
+    cycles: int               # cycles run: each sent the targets and one SYNC
     stop_cycle: int | None    # the cycle at which a stop or fault was acted on
     worst_following_error: np.ndarray   # (3,) m
     timing: CycleStats
@@ -54,134 +66,110 @@ class StopRequest:
             self.reason = reason
 
 
-def joint_counts(machine: Machine, position: np.ndarray) -> np.ndarray:
-    """Joint positions (N, 3) m as drive targets (N, 3) int32, refusing any outside the travel.
+@dataclass(frozen=True)
+class AxisChecks:
+    """What the loop checks each axis against, per axis in the drives' order."""
 
-    The last check before encoding: whatever produced `position`, no target outside
-    the joint limits ever becomes a frame.
-    """
-    position = np.asarray(position, dtype=float)
-    outside = (position < machine.lower) | (position > machine.upper) | ~np.isfinite(position)
-    if outside.any():
-        cycle, axis = np.argwhere(outside)[0]
-        raise ValueError(f"refusing to send {machine.joints[axis].name} = {position[cycle, axis]:.9g} m "
-                         f"(cycle {cycle}): outside {machine.joints[axis].min:g}..{machine.joints[axis].max:g} m")
-    columns = [to_counts(position[:, axis], d.counts_per_meter, d.sign, d.offset)
-               for axis, d in enumerate(machine.drives)]
-    return np.column_stack(columns).astype(np.int32)
+    names: tuple[str, ...]              # joint names, for messages
+    counts_per_meter: np.ndarray        # (axes,)
+    following_error: np.ndarray         # (axes,) m: largest |actual - commanded|
+    feedback_timeout: int               # cycles without a TPDO before the job stops
 
 
 class ServoLoop:
     """Streams one job; `run` returns a `LoopResult`. The caller disables the drives."""
 
-    def __init__(self, group: DriveGroup, machine: Machine, stream: Setpoints, runlog: RunLog,
-                 stop: StopRequest, progress=None, progress_period: float = 0.25):
-        self.group, self.machine, self.stream, self.runlog = group, machine, stream, runlog
-        self.stop, self.progress = stop, progress
-        targets = joint_counts(machine, stream.position)
-        self.targets = np.concatenate([targets, np.repeat(targets[-1:], HOLD_CYCLES, axis=0)])
-        self.counts_per_meter = np.array([d.counts_per_meter for d in machine.drives])
-        self.limits = np.array([d.following_error for d in machine.drives])
-        self.timeout = machine.bus.feedback_timeout_cycles
-        self.progress_every = max(1, int(progress_period / machine.motion.cycle_time))
+    def __init__(self, drives, targets: np.ndarray, cycle_time: float, checks: AxisChecks,
+                 records: CycleRecords, stop: StopRequest, stop_targets: Callable[[int], np.ndarray]):
+        self.drives, self.targets, self.cycle_time, self.checks = drives, targets, cycle_time, checks
+        self.records, self.stop, self.stop_targets = records, stop, stop_targets
 
     def run(self) -> LoopResult:
-        group, bus, machine = self.group, self.group.bus, self.machine
-        feedback, faults, sync = group.feedback, group.faults, group.sync
-        received = np.zeros_like(feedback.received_cycle)      # one consistent copy per cycle
-        actual = np.zeros_like(feedback.position_actual_value)
-        status = np.zeros_like(feedback.statusword)
-        records = self.runlog.records
-        capacity = len(records)
-        targets, streams = self.targets, group.streams(self.targets)
+        drives, checks = self.drives, self.checks
+        axes_count = len(drives.node_ids)
+        received = np.zeros(axes_count, np.int64)          # one consistent copy of the feedback per cycle
+        actual = np.zeros(axes_count, np.int32)
+        status = np.zeros(axes_count, np.uint16)
+        rows = self.records.rows
+        capacity = len(rows)
+        targets = self.targets
+        drives.load(targets)
         total = len(targets)
-        clock = CycleClock(machine.motion.cycle_time, capacity=capacity)
-        sent = np.zeros((capacity, 3), np.int64)              # what went out, by release
+        clock = CycleClock(self.cycle_time, capacity=capacity)
+        sent = np.zeros((capacity, axes_count), np.int64)   # what went out, by release
         flat_sent = sent.ravel()
-        followed = np.zeros(3, np.int64)
-        expected = np.zeros(3, np.int64)
-        error = np.zeros(3)
-        worst = np.zeros(3)
-        axes = np.arange(3)
+        followed = np.zeros(axes_count, np.int64)
+        expected = np.zeros(axes_count, np.int64)
+        error = np.zeros(axes_count)
+        worst = np.zeros(axes_count)
+        axes = np.arange(axes_count)
+        limits, counts_per_meter, timeout = checks.following_error, checks.counts_per_meter, checks.feedback_timeout
         base = 0                 # release of row 0 of the active targets
         k = -1                   # row of the active targets sent last
-        outcome, reason, stop_cycle = "completed", "the job ran to its end", None
-        feedback.reset()
+        outcome, reason, stop_cycle = Outcome.COMPLETED, "the job ran to its end", None
+        drives.reset_feedback()
         clock.start()
         while True:
             grid = clock.wait_next()
             # Releases, not grid cycles, index the stream: after a stall of this loop the
-            # next setpoint follows the last one sent, so every pair of consecutive targets
+            # next target follows the last one sent, so every pair of consecutive targets
             # on the bus is one the validation checked (a stall delays the job, it never
             # makes a target jump). The grid itself never drifts; stalls count as missed.
             i = clock.cycles - 1
             if i >= capacity:
-                outcome, reason, stop_cycle = "fault", "the run outlasted its log capacity", i
+                outcome, reason, stop_cycle = Outcome.FAULT, "the run outlasted its log capacity", i
                 break
             if self.stop.reason is not None and stop_cycle is None:
                 stop_cycle = i
-                targets = self._stop_targets(k if base == 0 else len(self.stream.position) - 1)
-                streams, total, base = group.streams(targets), len(targets), i
-                outcome, reason = "stopped", self.stop.reason
+                targets = self.stop_targets(k if base == 0 else len(self.targets) - 1)
+                drives.load(targets)
+                total, base = len(targets), i
+                outcome, reason = Outcome.STOPPED, self.stop.reason
             k = i - base
             if k >= total:
                 break
-            for stream in streams:
-                bus.send(stream.frame(k))
-            bus.send(sync)
+            drives.send_cycle(k)
             sent[i] = targets[k]
             # -- what the drives said about the cycles before ------------------------------
-            feedback.snapshot(received, status, actual)
-            fault = None
-            if faults.poll(time.monotonic()):            # EMCY, heartbeat lost or NMT state
-                fault = str(faults.first)
-            elif i > self.timeout and i - received.min() > self.timeout:
-                node = group.node_ids[int(np.argmin(received))]
-                fault = f"drive {node}: no feedback for {i - int(received.min())} cycles"
-            elif np.any(status & cia402.SW_FAULT):
-                axis = int(np.argmax(status & cia402.SW_FAULT))
-                fault = f"drive {group.node_ids[axis]}: statusword 0x{int(status[axis]):04X} says FAULT"
-            elif received.min() >= 1:
-                # a TPDO of cycle r reports the position sampled at SYNC r: the drive was
-                # then following the target of cycle r - 1
-                np.subtract(received, 1, out=followed)
-                followed *= 3
-                followed += axes
-                np.take(flat_sent, followed, out=expected)
-                np.subtract(actual, expected, out=error)
-                np.abs(error, out=error)
-                error /= self.counts_per_meter
-                np.maximum(worst, error, out=worst)
-                if np.any(error > self.limits):
-                    axis = int(np.argmax(error / self.limits))
-                    fault = (f"drive {group.node_ids[axis]} ({machine.joints[axis].name}): following error "
-                             f"{error[axis] * 1e3:.3f} mm exceeds {self.limits[axis] * 1e3:g} mm")
-            row = records[i]
-            row[0] = grid
-            row[1] = (time.monotonic_ns() - clock.deadline_ns(grid)) / 1000.0
-            row[2:5] = sent[i]
-            row[5:8] = status
-            row[8:11] = actual
-            row[11:14] = error
-            self.runlog.done = i + 1
+            drives.read_feedback(received, status, actual)
+            fault = drives.poll_faults(time.monotonic())       # EMCY, heartbeat lost or NMT state
+            if fault is None:
+                if i > timeout and i - received.min() > timeout:
+                    node = drives.node_ids[int(np.argmin(received))]
+                    fault = f"drive {node}: no feedback for {i - int(received.min())} cycles"
+                elif np.any(status & cia402.SW_FAULT):
+                    axis = int(np.argmax(status & cia402.SW_FAULT))
+                    fault = f"drive {drives.node_ids[axis]}: statusword 0x{int(status[axis]):04X} says FAULT"
+                elif received.min() >= 1:
+                    # a TPDO of cycle r reports the position sampled at SYNC r: the drive was
+                    # then following the target of cycle r - 1
+                    np.subtract(received, 1, out=followed)
+                    followed *= axes_count
+                    followed += axes
+                    np.take(flat_sent, followed, out=expected)
+                    np.subtract(actual, expected, out=error)
+                    np.abs(error, out=error)
+                    error /= counts_per_meter
+                    np.maximum(worst, error, out=worst)
+                    if np.any(error > limits):
+                        axis = int(np.argmax(error / limits))
+                        fault = (f"drive {drives.node_ids[axis]} ({checks.names[axis]}): following error "
+                                 f"{error[axis] * 1e3:.3f} mm exceeds {limits[axis] * 1e3:g} mm")
+            row = rows[i]
+            row[GRID] = grid
+            row[LATENESS] = clock.last_lateness_ns / 1000.0
+            row[SENT] = sent[i]
+            row[STATUS] = status
+            row[ACTUAL] = actual
+            row[FOLLOWING_ERROR] = error
+            self.records.done = i + 1
             if fault is not None:
-                outcome, reason, stop_cycle = "fault", fault, i
+                outcome, reason, stop_cycle = Outcome.FAULT, fault, i
                 break
-            if self.progress is not None and i % self.progress_every == 0:
-                self.progress(i, base + total, worst, clock.late, clock.missed)
-        if outcome == "fault":
+        if outcome is Outcome.FAULT:
             log.error("stopping all drives: %s", reason)
             try:
-                group.quick_stop()
+                drives.quick_stop()
             except DriveError as exc:                   # the faulty drive may not answer
                 log.error("quick stop: %s", exc)
-        return LoopResult(outcome, reason, self.runlog.done, stop_cycle, worst.copy(), clock.stats())
-
-    def _stop_targets(self, last: int) -> np.ndarray:
-        """The controlled stop from the state of stream row `last`, then a hold (counts)."""
-        last = min(max(last, 0), len(self.stream.position) - 1)
-        ramp = controlled_stop(self.machine, self.stream.position[last], self.stream.velocity[last],
-                               self.stream.acceleration[last])
-        log.info("controlled stop from stream row %d: %d cycles of ramp", last, len(ramp))
-        counts = joint_counts(self.machine, ramp)
-        return np.concatenate([counts, np.repeat(counts[-1:], HOLD_CYCLES, axis=0)])
+        return LoopResult(outcome, reason, self.records.done, stop_cycle, worst.copy(), clock.stats())

@@ -26,8 +26,8 @@ from pathlib import Path
 import can
 import numpy as np
 
-FEEDBACK_COLUMNS = ("grid_cycle", "lateness_us", "sent1", "sent2", "sent3", "status1", "status2", "status3",
-                    "actual1", "actual2", "actual3", "following_error1", "following_error2", "following_error3")
+from orthoglide.servo.state import COLUMNS, CycleRecords
+
 FLUSH_PERIOD = 0.2            # s between writes of the writer thread
 
 
@@ -47,16 +47,15 @@ class BusCapture(can.CanutilsLogWriter):
 
 
 class RunLog:
-    """One run's directory; `records` is filled by the cyclic loop, drained by a thread."""
+    """One run's directory; the loop's `records` are drained into feedback.csv by a thread."""
 
-    def __init__(self, directory: str | Path, capacity: int):
+    def __init__(self, directory: str | Path, records: CycleRecords):
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
-        self.records = np.zeros((capacity, len(FEEDBACK_COLUMNS)))
-        self.done = 0                       # rows [0, done) are complete; set by the loop
+        self.records = records
         self._written = 0
         self._feedback = open(self.directory / "feedback.csv", "w")
-        self._feedback.write(",".join(FEEDBACK_COLUMNS) + "\n")
+        self._feedback.write(",".join(COLUMNS) + "\n")
         self._stop = threading.Event()
         self._writer = threading.Thread(target=self._drain_forever, name="runlog", daemon=True)
         self._events = logging.FileHandler(self.directory / "events.log")
@@ -82,9 +81,9 @@ class RunLog:
         self._writer.start()
 
     def _drain(self) -> None:
-        done = self.done
+        done = self.records.done
         if done > self._written:
-            rows = self.records[self._written:done]
+            rows = self.records.rows[self._written:done]
             np.savetxt(self._feedback, rows, delimiter=",",
                        fmt=["%.0f", "%.1f"] + ["%.0f"] * 9 + ["%.9f"] * 3)
             self._feedback.flush()

@@ -9,11 +9,13 @@ time-synchronised. Between waypoints the deviation from the plan grows as about
 jerk x T^3 / 160: Ruckig's synchronised profiles use the full jerk limit, so at
 500 m/s^3 it is about 5 um at T = 10 ms and 0.6 um at T = 5 ms (the default).
 
-Ruckig stretches a segment whose limits cannot be met in time. That is never let
-through: the whole job is re-planned slower (every axis together, same poses along the
-path) until no segment stretches, up to `MAX_TIME_SCALE`, beyond which it is refused.
-Before the path, a synchronised rest-to-rest move brings the machine from its current
-pose to the first planned pose. `validate` checks the whole stream before anything moves.
+The stage takes a plan and the machine's limits, never the job: it does not plan.
+Ruckig stretches a segment whose limits cannot be met in time; that is never let
+through: `follow` raises `Stretched`, and whoever owns the job plans it again slower
+(`needed_time_scale` says how much slower the plan's own rates need it). Before the
+path, a synchronised rest-to-rest move brings the machine from its current pose to the
+first planned pose. `orthoglide.stream.validate` checks the whole stream before
+anything moves.
 """
 
 from __future__ import annotations
@@ -22,21 +24,27 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, Ruckig, RuckigError, Synchronization, Trajectory
+from ruckig import InputParameter, Ruckig, RuckigError, Synchronization, Trajectory
 
-from orthoglide.model import kinematics as kin
-from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
-from orthoglide.plan.planner import Plan, PlanError, plan_job
+from orthoglide.model.differences import peaks
+from orthoglide.plan.planner import Plan
 
 log = logging.getLogger(__name__)
 
 MAX_TIME_SCALE = 8.0          # the slowest re-timing tried before a job is refused
-LIMIT_SLACK = 1e-9            # relative slack on limits for floating-point noise
 
 
 class SetpointError(Exception):
-    """The job cannot be turned into a valid setpoint stream."""
+    """The plan cannot be turned into a valid setpoint stream."""
+
+
+class Stretched(SetpointError):
+    """Ruckig would stretch a segment: the plan must run slower (at least `needed` times)."""
+
+    def __init__(self, message: str, needed: float):
+        super().__init__(message)
+        self.needed = needed
 
 
 @dataclass(frozen=True)
@@ -66,7 +74,7 @@ class Setpoints:
         return self.path_duration / self.planned_duration - 1.0
 
 
-class _Follower:
+class Follower:
     """One reusable Ruckig calculator for three synchronised axes at the machine's limits."""
 
     def __init__(self, machine: Machine):
@@ -104,8 +112,9 @@ def _waypoint_states(plan: Plan, every: int) -> tuple[np.ndarray, np.ndarray, np
     return index, plan.rho[index], velocity[index], acceleration[index]
 
 
-def _follow(plan: Plan, machine: Machine, follower: _Follower) -> tuple[np.ndarray, ...] | None:
-    """(p, v, a) at every plan cycle following its waypoints; None if Ruckig stretched a segment."""
+def follow(plan: Plan, machine: Machine) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(p, v, a) at every plan cycle following its waypoints; `Stretched` if a segment cannot keep time."""
+    follower = Follower(machine)
     cycle = machine.motion.cycle_time
     every = int(round(machine.motion.waypoint_interval / cycle))
     index, wp, wv, wa = _waypoint_states(plan, every)
@@ -122,12 +131,11 @@ def _follow(plan: Plan, machine: Machine, follower: _Follower) -> tuple[np.ndarr
         try:
             trajectory = follower.move(state, target, duration)
         except RuckigError as exc:
-            log.info("segment at t = %.4f s: %s", plan.t[first], exc)
-            return None
+            raise Stretched(f"segment at t = {plan.t[first]:.4f} s: {exc}",
+                            max(needed_time_scale(plan, machine), 1.01)) from None
         if trajectory.duration > duration * (1 + 1e-9) + 1e-12:
-            log.info("segment at t = %.4f s stretched from %.4f to %.4f s", plan.t[first], duration,
-                     trajectory.duration)
-            return None
+            raise Stretched(f"segment at t = {plan.t[first]:.4f} s stretched from {duration:.4f} to "
+                            f"{trajectory.duration:.4f} s", max(needed_time_scale(plan, machine), 1.01))
         follower.sample(trajectory, cycle * np.arange(1, last - first + 1),
                         p[first + 1:last + 1], v[first + 1:last + 1], a[first + 1:last + 1])
         # the next segment starts from where this one really ended (Ruckig may land a few
@@ -136,20 +144,18 @@ def _follow(plan: Plan, machine: Machine, follower: _Follower) -> tuple[np.ndarr
     return p, v, a
 
 
-def _needed_scale(plan: Plan, machine: Machine) -> float:
-    """The time scale at which the plan's own velocity, acceleration and jerk fit the limits."""
-    dt = machine.motion.cycle_time
-    ratios = [1.0]
-    for order, limit in ((1, machine.max_velocity), (2, machine.max_acceleration), (3, machine.max_jerk)):
-        if len(plan.t) > order:
-            peak = np.max(np.abs(np.diff(plan.rho, n=order, axis=0)), axis=0) / dt ** order
-            ratios.append(float(np.max(peak / limit)) ** (1.0 / order))
-    return max(ratios)
+def needed_time_scale(plan: Plan, machine: Machine) -> float:
+    """The time scale at which the plan's own velocity, acceleration and jerk fit the limits (>= 1).
+
+    Running a plan k times slower divides its n-th rates by k^n, hence the n-th roots.
+    """
+    use = peaks(plan.rho, machine.motion.cycle_time) / machine.limits
+    return max(1.0, *(float(np.max(use[order])) ** (1.0 / (order + 1)) for order in range(3)))
 
 
 def approach(machine: Machine, start: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, ...]:
     """A synchronised rest-to-rest joint move from `start` to `target`, at every cycle."""
-    follower = _Follower(machine)
+    follower = Follower(machine)
     zeros = [0.0, 0.0, 0.0]
     trajectory = follower.move((list(map(float, start)), zeros, zeros), (list(map(float, target)), zeros, zeros), None)
     cycles = int(np.ceil(trajectory.duration / machine.motion.cycle_time - 1e-9))
@@ -160,94 +166,22 @@ def approach(machine: Machine, start: np.ndarray, target: np.ndarray) -> tuple[n
     return p, v, a
 
 
-def generate(job: Job, start_pose: np.ndarray | None = None, plan: Plan | None = None) -> Setpoints:
-    """The whole setpoint stream of a job: approach from `start_pose`, then the path.
+def generate(plan: Plan, machine: Machine, start_pose: np.ndarray | None, *, time_scale: float = 1.0,
+             planned_duration: float | None = None) -> Setpoints:
+    """The setpoint stream of a plan: the approach from `start_pose` (None: none), then the path.
 
-    Raises `SetpointError` when no timing up to `MAX_TIME_SCALE` fits the limits.
+    `time_scale` and `planned_duration` say how the plan was timed against the job's own
+    feeds, for the stream's figures; `Stretched` when a segment cannot keep time.
     """
-    machine = job.machine
-    plan = plan or plan_job(job)
-    planned_duration = float(plan.t[-1])
-    follower = _Follower(machine)
-    scale = 1.0
-    needed = _needed_scale(plan, machine)
-    while True:
-        if needed > 1.0 + 1e-12:
-            scale *= needed * 1.02
-            if scale > MAX_TIME_SCALE:
-                raise SetpointError(f"the job needs to run more than {MAX_TIME_SCALE:g} times slower than "
-                                    f"planned to fit the joints' limits; lower the feed or the path's duration")
-            log.info("slowing the job down: time scale %.4f", scale)
-            try:
-                plan = plan_job(job, plan.strategy, time_scale=scale)
-            except PlanError as exc:
-                raise SetpointError(str(exc)) from None
-        followed = _follow(plan, machine, follower)
-        if followed is not None:
-            break
-        needed = max(_needed_scale(plan, machine), 1.01)
-    p, v, a = followed
+    p, v, a = follow(plan, machine)
     if start_pose is not None and np.max(np.abs(np.asarray(start_pose) - plan.rho[0])) > 1e-12:
         ap, av, aa = approach(machine, np.asarray(start_pose, dtype=float), plan.rho[0])
         p, v, a = (np.concatenate([x[:-1], y]) for x, y in ((ap, p), (av, v), (aa, a)))
         path_start = len(ap) - 1
     else:
         path_start = 0
-    return Setpoints(machine.motion.cycle_time, p, v, a, path_start, plan, scale, planned_duration)
-
-
-@dataclass(frozen=True)
-class StreamReport:
-    """What `validate` measured: the peaks per axis as fractions of their limits."""
-
-    velocity: np.ndarray         # (3,) peak |finite-difference velocity| / limit
-    acceleration: np.ndarray
-    jerk: np.ndarray
-    path_deviation: float        # m, largest distance of the tool from the planned point
-
-
-def validate(setpoints: Setpoints, machine: Machine) -> StreamReport:
-    """Check the whole stream before anything moves; raise `SetpointError` at the first fault.
-
-    Every setpoint inside the joint limits; every finite difference (first, second and
-    third, for velocity, acceleration and jerk) inside its limit; the tool (forward
-    kinematics of the setpoints) within `path_tolerance` of the plan along the path.
-    """
-    p, dt, names = setpoints.position, setpoints.cycle_time, [j.name for j in machine.joints]
-    t = setpoints.t
-
-    def refuse(what: str, cycle: int, axis: int | None, value: float, limit: str) -> None:
-        where = f"t = {t[cycle]:.4f} s (cycle {cycle})" + (f", {names[axis]}" if axis is not None else "")
-        raise SetpointError(f"setpoint stream refused at {where}: {what} {value:.6g} {limit}")
-
-    if not np.all(np.isfinite(p)):
-        cycle = int(np.argmax(~np.all(np.isfinite(p), axis=1)))
-        refuse("position", cycle, None, float("nan"), "is not a number")
-    for axis, joint in enumerate(machine.joints):
-        outside = (p[:, axis] < joint.min) | (p[:, axis] > joint.max)
-        if outside.any():
-            cycle = int(np.argmax(outside))
-            refuse("position", cycle, axis, p[cycle, axis], f"m is outside {joint.min:g}..{joint.max:g} m")
-    peaks = []
-    for order, (what, limits, unit) in enumerate((("velocity", machine.max_velocity, "m/s"),
-                                                 ("acceleration", machine.max_acceleration, "m/s^2"),
-                                                 ("jerk", machine.max_jerk, "m/s^3")), start=1):
-        diff = np.abs(np.diff(p, n=order, axis=0)) / dt ** order
-        rounding = 2 ** order * 4 * np.finfo(float).eps * max(1.0, float(np.abs(p).max())) / dt ** order
-        over = diff > limits * (1 + LIMIT_SLACK) + rounding
-        if over.any():
-            cycle, axis = np.unravel_index(int(np.argmax(over)), over.shape)
-            refuse(what, int(cycle) + order, int(axis), diff[cycle, axis], f"{unit} exceeds {limits[axis]:g} {unit}")
-        peaks.append(diff.max(axis=0) / limits if len(diff) else np.zeros(3))
-    plan = setpoints.plan
-    on_path = p[setpoints.path_start:]
-    tool = kin.forward(machine.geometry, on_path, plan.assembly)
-    deviation = np.linalg.norm(tool - plan.xy, axis=1)
-    if not np.all(np.isfinite(deviation)) or deviation.max() > machine.motion.path_tolerance:
-        cycle = int(np.argmax(np.where(np.isfinite(deviation), deviation, np.inf)))
-        refuse("path deviation", setpoints.path_start + cycle, None, deviation[cycle] * 1e6,
-               f"um exceeds path_tolerance {machine.motion.path_tolerance * 1e6:g} um")
-    return StreamReport(peaks[0], peaks[1], peaks[2], float(deviation.max()))
+    planned = float(plan.t[-1]) if planned_duration is None else planned_duration
+    return Setpoints(machine.motion.cycle_time, p, v, a, path_start, plan, time_scale, planned)
 
 
 def write_csv(setpoints: Setpoints, path) -> None:
@@ -256,28 +190,3 @@ def write_csv(setpoints: Setpoints, path) -> None:
     with open(path, "w", newline="") as f:
         f.write("t,rho1,rho2,rho3,v1,v2,v3\n")
         np.savetxt(f, data, delimiter=",", fmt="%.15g")
-
-
-def controlled_stop(machine: Machine, position, velocity, acceleration) -> np.ndarray:
-    """Positions at every cycle of a synchronised stop to zero velocity and acceleration.
-
-    Ruckig's velocity interface brings all three axes to rest at the same instant
-    within their acceleration and jerk limits; the first row is the first cycle after
-    the given state. Ruckig ignores position limits, so the ramp is clamped to the
-    joints' travel (as a drive's software limit would): no setpoint outside it is sent.
-    """
-    follower = _Follower(machine)
-    inp = follower.input
-    inp.control_interface = ControlInterface.Velocity
-    inp.synchronization = Synchronization.Time
-    zeros = [0.0, 0.0, 0.0]
-    trajectory = follower.move((list(map(float, position)), list(map(float, velocity)),
-                                list(map(float, acceleration))), (zeros, zeros, zeros), None)
-    cycles = max(1, int(np.ceil(trajectory.duration / machine.motion.cycle_time - 1e-9)))
-    times = np.minimum(machine.motion.cycle_time * np.arange(1, cycles + 1), trajectory.duration)
-    p, v, a = (np.empty((cycles, 3)) for _ in range(3))
-    follower.sample(trajectory, times, p, v, a)
-    clamped = np.clip(p, machine.lower, machine.upper)
-    if np.any(clamped != p):
-        log.warning("the stop ramp reaches a joint limit and is held there")
-    return clamped

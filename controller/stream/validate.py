@@ -1,0 +1,121 @@
+"""Validation of a setpoint stream, whole, before anything moves: what it checks is what is sent.
+
+The positions are checked as computed and again as the drives will receive them,
+encoded to counts and decoded back (`orthoglide.drivers.scaling`), so that a coarse or
+overflowing scale, or a rounding that leaves the travel, is refused here and not met on
+the bus. Rates are judged by `orthoglide.model.differences`, the estimator the planner
+and the setpoint stage use too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from orthoglide.config.machine import Machine
+from orthoglide.drivers.scaling import ScalingError, to_counts, to_meters
+from orthoglide.model import kinematics as kin
+from orthoglide.model.differences import ORDERS, UNITS, differences
+from orthoglide.stream.setpoints import SetpointError, Setpoints
+
+LIMIT_SLACK = 1e-9            # relative slack on limits for floating-point noise
+
+
+@dataclass(frozen=True)
+class StreamReport:
+    """What `validate` measured (peaks per axis as fractions of their limits) and the targets it checked."""
+
+    velocity: np.ndarray         # (3,) peak |finite-difference velocity| / limit
+    acceleration: np.ndarray
+    jerk: np.ndarray
+    path_deviation: float        # m, largest distance of the tool from the planned point, as encoded
+    targets: np.ndarray          # (M, 3) int32: the drive counts that were checked, to be sent as they are
+
+
+def encode(machine: Machine, position: np.ndarray) -> np.ndarray:
+    """Joint positions (N, 3) m as drive targets (N, 3) int32, refusing any outside the travel.
+
+    The last check before encoding: whatever produced `position`, no target outside the
+    joint limits, and none that int32 counts cannot carry, ever becomes a frame.
+    """
+    position = np.asarray(position, dtype=float)
+    outside = (position < machine.lower) | (position > machine.upper) | ~np.isfinite(position)
+    if outside.any():
+        cycle, axis = np.argwhere(outside)[0]
+        joint = machine.joints[axis]
+        raise SetpointError(f"refusing to send {joint.name} = {position[cycle, axis]:.9g} m (cycle {cycle}): "
+                            f"outside {joint.min:g}..{joint.max:g} m")
+    try:
+        return to_counts(position, *_scaling(machine)).astype(np.int32)
+    except ScalingError as exc:
+        raise SetpointError(f"the drives' counts cannot carry the stream: {exc}") from None
+
+
+def decode(machine: Machine, counts: np.ndarray) -> np.ndarray:
+    """Drive counts (N, 3) as the joint positions (m) they command."""
+    return to_meters(counts, *_scaling(machine))
+
+
+def _scaling(machine: Machine) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    drives = machine.drives
+    return (np.array([d.counts_per_meter for d in drives]), np.array([d.sign for d in drives]),
+            np.array([d.offset for d in drives]))
+
+
+def validate(setpoints: Setpoints, machine: Machine) -> StreamReport:
+    """Check the whole stream before anything moves; raise `SetpointError` at the first fault.
+
+    Twice: the positions as computed, then the targets the drives will receive (encoded
+    to counts and decoded back). Every position inside the joint limits; every finite
+    difference (velocity, acceleration, jerk) inside its limit, the targets' with the
+    allowance that rounding to whole counts adds and no more (|n-th difference of the
+    rounding| <= 2^(n-1) counts); the tool (forward kinematics of the targets) within
+    `path_tolerance` of the plan along the path. Returns the figures and the targets.
+    """
+    p, dt = setpoints.position, setpoints.cycle_time
+    t = setpoints.t
+    names = [j.name for j in machine.joints]
+
+    def refuse(what: str, cycle: int, axis: int | None, value: float, limit: str) -> None:
+        where = f"t = {t[cycle]:.4f} s (cycle {cycle})" + (f", {names[axis]}" if axis is not None else "")
+        raise SetpointError(f"setpoint stream refused at {where}: {what} {value:.6g} {limit}")
+
+    def check(position: np.ndarray, quantum: np.ndarray, what: str) -> np.ndarray:
+        """Limits of `position` (rates allowed `quantum` m of rounding per axis); the peak uses."""
+        if not np.all(np.isfinite(position)):
+            refuse(f"{what}position", int(np.argmax(~np.all(np.isfinite(position), axis=1))), None,
+                   float("nan"), "is not a number")
+        for axis, joint in enumerate(machine.joints):
+            outside = (position[:, axis] < joint.min) | (position[:, axis] > joint.max)
+            if outside.any():
+                cycle = int(np.argmax(outside))
+                refuse(f"{what}position", cycle, axis, position[cycle, axis],
+                       f"m is outside {joint.min:g}..{joint.max:g} m")
+        use = np.zeros((3, 3))
+        for order, (name, unit) in enumerate(zip(ORDERS, UNITS), start=1):
+            limits = machine.limits[order - 1]
+            diff = np.abs(differences(position, dt, order))
+            rounding = 2 ** order * 4 * np.finfo(float).eps * max(1.0, float(np.abs(position).max())) / dt ** order
+            allowed = limits * (1 + LIMIT_SLACK) + rounding + 2 ** (order - 1) * quantum / dt ** order
+            over = diff > allowed
+            if over.any():
+                cycle, axis = np.unravel_index(int(np.argmax(over)), over.shape)
+                refuse(f"{what}{name}", int(cycle) + order, int(axis), diff[cycle, axis],
+                       f"{unit} exceeds {limits[axis]:g} {unit}")
+            if len(diff):
+                use[order - 1] = diff.max(axis=0) / limits
+        return use
+
+    use = check(p, np.zeros(3), "")
+    targets = encode(machine, p)
+    sent = decode(machine, targets)
+    check(sent, 1.0 / np.array([d.counts_per_meter for d in machine.drives]), "encoded ")
+    plan = setpoints.plan
+    tool = kin.forward(machine.geometry, sent[setpoints.path_start:], plan.assembly)
+    deviation = np.linalg.norm(tool - plan.xy, axis=1)
+    if not np.all(np.isfinite(deviation)) or deviation.max() > machine.motion.path_tolerance:
+        cycle = int(np.argmax(np.where(np.isfinite(deviation), deviation, np.inf)))
+        refuse("path deviation", setpoints.path_start + cycle, None, deviation[cycle] * 1e6,
+               f"um exceeds path_tolerance {machine.motion.path_tolerance * 1e6:g} um")
+    return StreamReport(use[0], use[1], use[2], float(deviation.max()), targets)
