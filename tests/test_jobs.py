@@ -60,3 +60,11 @@ def test_check_reports_the_figures_a_person_needs(capsys):
                   "singularity margins", "peak velocity", "peak acceleration", "peak jerk", "path deviation",
                   "bus load"):
         assert f"  {label} " in out, label
+
+
+def test_shipped_examples_are_found_by_their_repository_path_from_any_directory(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["check", "config/jobs/paper-circle.yaml"]) == 0
+    assert "OK: the job can run" in capsys.readouterr().out
+    assert main(["check", "config/jobs/no-such-job.yaml"]) == 2
+    assert "file not found" in capsys.readouterr().err

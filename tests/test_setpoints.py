@@ -53,7 +53,7 @@ def test_written_setpoints_respect_every_limit_by_finite_differences(job, tmp_pa
     assert "stretch against the plan: 0.000 %" in out
 
 
-def test_paper_job_duration_stretch_and_path_deviation(job, stream):
+def test_paper_job_keeps_its_duration_and_stays_within_the_path_tolerance_as_encoded(job, stream):
     report = validate(stream, job.machine)
     assert stream.stretch < 0.01
     assert report.path_deviation < 10e-6

@@ -26,8 +26,18 @@ class UserError(Exception):
     """A refusal to report as one line, exit status 2."""
 
 
+def job_path(name: str) -> Path:
+    """The job file `name`, or a shipped example by its repository path (config/jobs/...) from anywhere."""
+    path = Path(name)
+    if not path.exists():
+        example = shipped(name.removeprefix("config/"))
+        if example.is_file():
+            return example
+    return path
+
+
 def _job(args):
-    return load_job(args.job)
+    return load_job(job_path(args.job))
 
 
 def cmd_plan(args) -> int:
