@@ -9,7 +9,8 @@ geometry:
   table:    {origin: [-0.5, -1.0], direction_deg: 45.0} # rho1 axis
   working_mode: [1, 1]                # sigma_a, sigma_b
 
-joints:                               # metres, m/s, m/s^2, m/s^3
+joints:                               # metres, m/s, m/s^2, m/s^3; each may set soft_margin (m, default
+                                      # 10 um): the planner keeps every pose that far inside min..max
   table:    {min: -1.0, max: 1.0, max_velocity: 1.0, max_acceleration: 5.0, max_jerk: 100.0}
   slider_a: {min: 0.0, max: 1.5, max_velocity: 2.0, max_acceleration: 20.0, max_jerk: 500.0}
   slider_b: {min: 0.0, max: 1.5, max_velocity: 2.0, max_acceleration: 20.0, max_jerk: 500.0}

@@ -86,7 +86,7 @@ JOB_CASES = [
     ("line with no start", HEAD + "path:\n  - line: {to: [0.2, 0.4], feed: 0.05}\n", None, "start",
      r"is needed: path\[0\] is a line"),
     ("table start outside travel", HEAD + "initial_table_position: 3\npath:\n" + CIRCLE,
-     "initial_table_position", "initial_table_position", r"must be within the table's travel -1..1 m, got 3"),
+     "initial_table_position", "initial_table_position", r"must be within the table's soft limits -0.99999..0.99999 m, got 3"),
     ("circle too fast", HEAD + "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 0.5}\n",
      "circle", "path[0].circle.duration", r"cannot be done in 0.5 s"),
     ("target of three numbers", POCKET + "  - line: {to: [0.2, 0.5, 0.0], feed: 0.05}\n", "[0.2, 0.5, 0.0]",

@@ -84,14 +84,18 @@ def test_optimal_reports_points_whose_optimum_sits_on_a_joint_limit(job_files):
                                  "home:": "home: [0.5, 0.75, 0.75]"})
     job = load_job(job_files(PAPER_JOB_TEXT, machine))
     plan = plan_job(job, "optimal")
-    on_min = np.abs(plan.rho[:, 0] - 0.2) < 1e-6
+    soft_min = job.machine.joints[0].soft_min
+    assert soft_min == pytest.approx(0.2 + 10e-6)                # the default soft margin inside the travel
+    on_min = np.abs(plan.rho[:, 0] - soft_min) < 1e-6
     assert on_min.any() and not on_min.all()
     np.testing.assert_array_equal(plan.on_limit, on_min)
     assert "table min" in plan.limits_touched(job.machine)
     table = np.linspace(0.2, 1.0, 80001)
     picks = np.flatnonzero(on_min)[::200]
     k, _ = redundancy.admissible_kappa(job.machine, plan.xy[picks][:, None, :], table[None, :])
-    assert np.all(np.argmin(k, axis=1) == 0)     # brute force agrees: the optimum is the limit
+    first = np.argmax(np.isfinite(k), axis=1)                      # the first admissible table position
+    assert np.all(np.argmin(k, axis=1) == first)     # brute force agrees: the optimum is the soft limit
+    np.testing.assert_allclose(table[first], soft_min, atol=1e-5)
 
 
 def test_least_norm_converges_under_step_refinement(job):

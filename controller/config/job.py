@@ -146,9 +146,9 @@ def load_job(path: str | FilePath) -> Job:
     initial = root.number("initial_table_position", None, unit="m")
     if initial is not None:
         table = machine.joints[0]
-        if not table.min <= initial <= table.max:
-            raise root.error("initial_table_position",
-                             f"must be within the table's travel {table.min:g}..{table.max:g} m, got {initial:g}")
+        if not table.soft_min <= initial <= table.soft_max:
+            raise root.error("initial_table_position", f"must be within the table's soft limits "
+                             f"{table.soft_min:.9g}..{table.soft_max:.9g} m, got {initial:g}")
     limits = PathLimits(machine.motion.max_path_acceleration, machine.motion.max_path_jerk)
     segments = _segments(root, limits)
     root.done()

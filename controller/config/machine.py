@@ -17,9 +17,19 @@ from orthoglide.model.kinematics import Geometry, unit
 JOINT_NAMES = ("table", "slider_a", "slider_b")
 
 
+DEFAULT_SOFT_MARGIN = 10e-6   # m: soft limits this far inside the travel (see `Joint`)
+
+
 @dataclass(frozen=True)
 class Joint:
-    """Travel and dynamic limits of one axis, in metres and seconds."""
+    """Travel and dynamic limits of one axis, in metres and seconds.
+
+    `min` and `max` are the hard travel: no setpoint ever leaves it (the validation checks
+    it exactly). The planner keeps every pose within the soft limits, `soft_margin` inside
+    the travel, as LinuxCNC keeps its soft limits inside the machine's: the setpoint
+    stage's interpolation between planned poses may pass a soft limit by a few tens of
+    nanometres where a pose sits on it, never the travel.
+    """
 
     name: str
     min: float
@@ -27,6 +37,15 @@ class Joint:
     max_velocity: float
     max_acceleration: float
     max_jerk: float
+    soft_margin: float = DEFAULT_SOFT_MARGIN
+
+    @property
+    def soft_min(self) -> float:
+        return self.min + self.soft_margin
+
+    @property
+    def soft_max(self) -> float:
+        return self.max - self.soft_margin
 
 
 @dataclass(frozen=True)
@@ -86,6 +105,14 @@ class Machine:
         return np.array([j.max for j in self.joints])
 
     @property
+    def soft_lower(self) -> np.ndarray:
+        return np.array([j.soft_min for j in self.joints])
+
+    @property
+    def soft_upper(self) -> np.ndarray:
+        return np.array([j.soft_max for j in self.joints])
+
+    @property
     def max_velocity(self) -> np.ndarray:
         return np.array([j.max_velocity for j in self.joints])
 
@@ -138,6 +165,7 @@ def _joints(root: Section) -> tuple[Joint, ...]:
             j.number("max_velocity", above=0.0, unit="m/s"),
             j.number("max_acceleration", above=0.0, unit="m/s^2"),
             j.number("max_jerk", above=0.0, unit="m/s^3"),
+            j.number("soft_margin", DEFAULT_SOFT_MARGIN, min=0.0, max=(high - low) / 4, unit="m"),
         ))
         j.done()
     joints.done()

@@ -23,7 +23,7 @@ from orthoglide.config.machine import Machine
 from orthoglide.plan.timelaw import build_time_law
 
 CSV_HEADER = ("t", "x", "y", "rho1", "rho2", "rho3", "kappa")
-LIMIT_TOLERANCE = 1e-6      # m: a joint this close to a limit is "on" it
+LIMIT_TOLERANCE = 1e-6      # m: a joint this close to a soft limit is "on" it
 
 
 class PlanError(Exception):
@@ -50,9 +50,9 @@ class Plan:
     def limits_touched(self, machine: Machine) -> list[str]:
         touched = []
         for axis, joint in enumerate(machine.joints):
-            if np.any(self.rho[:, axis] <= joint.min + LIMIT_TOLERANCE):
+            if np.any(self.rho[:, axis] <= joint.soft_min + LIMIT_TOLERANCE):
                 touched.append(f"{joint.name} min")
-            if np.any(self.rho[:, axis] >= joint.max - LIMIT_TOLERANCE):
+            if np.any(self.rho[:, axis] >= joint.soft_max - LIMIT_TOLERANCE):
                 touched.append(f"{joint.name} max")
         return touched
 
@@ -97,7 +97,8 @@ def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None
     if np.any(assembly != assembly[0]):
         i = int(np.argmax(assembly != assembly[0]))
         raise PlanError(f"path point {i} (t = {t[i]:.4f} s) crosses a parallel singularity")
-    on_limit = np.any((rho <= machine.lower + LIMIT_TOLERANCE) | (rho >= machine.upper - LIMIT_TOLERANCE), axis=1)
+    on_limit = np.any((rho <= machine.soft_lower + LIMIT_TOLERANCE) | (rho >= machine.soft_upper - LIMIT_TOLERANCE),
+                      axis=1)
     return Plan(strategy, t, xy, rho, k, int(assembly[0]), on_limit, tuple(notes))
 
 
@@ -125,7 +126,7 @@ def _global(job: Job, law, t: np.ndarray, start: float, notes: list[str]) -> np.
 
 
 def _check_poses(machine: Machine, t: np.ndarray, xy: np.ndarray, rho: np.ndarray, strategy: str) -> None:
-    """Refuse the first pose that is unreachable, outside the travel or too close to a singularity."""
+    """Refuse the first pose that is unreachable, outside the soft limits or too close to a singularity."""
     def fail(i: int, what: str) -> None:
         raise PlanError(f"{strategy}: path point {i} (t = {t[i]:.4f} s) at ({xy[i, 0]:.6g}, {xy[i, 1]:.6g}) m: {what}")
 
@@ -133,10 +134,11 @@ def _check_poses(machine: Machine, t: np.ndarray, xy: np.ndarray, rho: np.ndarra
     if bad.any():
         fail(int(np.argmax(bad)), "out of the links' reach")
     for axis, joint in enumerate(machine.joints):
-        outside = (rho[:, axis] < joint.min - 1e-12) | (rho[:, axis] > joint.max + 1e-12)
+        outside = (rho[:, axis] < joint.soft_min - 1e-12) | (rho[:, axis] > joint.soft_max + 1e-12)
         if outside.any():
             i = int(np.argmax(outside))
-            fail(i, f"{joint.name} at {rho[i, axis]:.6g} m is outside its travel {joint.min:g}..{joint.max:g} m")
+            fail(i, f"{joint.name} at {rho[i, axis]:.9g} m is outside its soft limits {joint.soft_min:.9g}.."
+                    f"{joint.soft_max:.9g} m (travel {joint.min:g}..{joint.max:g} m)")
     parallel, serial = kin.singularity_distances(machine.geometry, xy, rho)
     margin = machine.motion.singularity_margin
     for name, measure in (("parallel", parallel), ("serial", serial)):

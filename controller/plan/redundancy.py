@@ -27,12 +27,12 @@ GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 def admissible_kappa(machine: Machine, xy: np.ndarray, rho1: np.ndarray, *, with_table: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """kappa and joints for table positions rho1 (broadcast against xy[..., 0]); inf where not admissible.
 
-    Admissible: C reachable, every joint within its travel, and the pose at least
+    Admissible: C reachable, every joint within its soft limits, and the pose at least
     `singularity_margin` away from both kinds of singularity.
     """
     geometry = machine.geometry
     rho = kin.inverse(geometry, xy, rho1)
-    inside = np.all((rho >= machine.lower) & (rho <= machine.upper), axis=-1)
+    inside = np.all((rho >= machine.soft_lower) & (rho <= machine.soft_upper), axis=-1)
     k, parallel, serial = kin.conditioning(geometry, xy, rho, with_table=with_table)
     margin = machine.motion.singularity_margin
     ok = inside & (parallel >= margin) & (serial >= margin)
@@ -47,13 +47,13 @@ def per_point_optimum(machine: Machine, xy: np.ndarray, grid_points: int = 64,
     at once; golden-section search then refines each bracket to ~1e-10 m.
     """
     table = machine.joints[0]
-    grid = np.linspace(table.min, table.max, grid_points)
+    grid = np.linspace(table.soft_min, table.soft_max, grid_points)
     k, _ = admissible_kappa(machine, xy[:, None, :], grid[None, :])
     best = np.argmin(k, axis=1)
     none = ~np.isfinite(k[np.arange(len(xy)), best])
     step = grid[1] - grid[0]
-    low = np.maximum(grid[best] - step, table.min)
-    high = np.minimum(grid[best] + step, table.max)
+    low = np.maximum(grid[best] - step, table.soft_min)
+    high = np.minimum(grid[best] + step, table.soft_max)
     best_x = grid[best].copy()
     best_k = k[np.arange(len(xy)), best]
 
@@ -164,13 +164,13 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     so that the acceleration limit spans `acceleration_bins` cells per knot.
     """
     table = machine.joints[0]
-    grid_step = (table.max - table.min) / grid_cells
+    grid_step = (table.soft_max - table.soft_min) / grid_cells
     knots = max(2, int(np.ceil(duration / np.sqrt(acceleration_bins * grid_step / table.max_acceleration))))
     dt = duration / knots
     a = int(np.floor(table.max_acceleration * dt * dt / grid_step + 1e-9))   # acceleration bins
     w = int(np.floor(table.max_velocity * dt / grid_step + 1e-9))             # velocity bins
-    below = int(np.floor((rho1_start - table.min) / grid_step + 1e-9))
-    above = int(np.floor((table.max - rho1_start) / grid_step + 1e-9))
+    below = int(np.floor((rho1_start - table.soft_min) / grid_step + 1e-9))
+    above = int(np.floor((table.soft_max - rho1_start) / grid_step + 1e-9))
     grid = rho1_start + grid_step * np.arange(-below, above + 1)
     n, start = len(grid), below
     d_values = np.arange(-w, w + 1)

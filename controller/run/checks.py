@@ -21,7 +21,7 @@ from orthoglide.drivers.drive import csp_configuration
 from orthoglide.model import kinematics as kin
 from orthoglide.plan.planner import Plan, PlanError, dynamic_problems, plan_job
 from orthoglide.stream import setpoints as sp
-from orthoglide.stream.validate import StreamReport, validate
+from orthoglide.stream.validate import StreamReport, decode, validate
 
 log = logging.getLogger(__name__)
 
@@ -124,10 +124,10 @@ def _plan_facts(report: PreflightReport, job: Job, plan: Plan) -> None:
     report.add("kappa", f"max {plan.kappa[worst]:.4f} at t = {plan.t[worst]:.3f} s "
                         f"({plan.xy[worst, 0]:.4f}, {plan.xy[worst, 1]:.4f}) m, mean {plan.kappa.mean():.4f}")
     for axis, joint in enumerate(machine.joints):
-        low = plan.rho[:, axis].min() - joint.min
-        high = joint.max - plan.rho[:, axis].max()
-        report.add(f"{joint.name} travel", f"{plan.rho[:, axis].min():.4f} .. {plan.rho[:, axis].max():.4f} m, "
-                                           f"margins {low * 1e3:.1f} / {high * 1e3:.1f} mm")
+        low, high = plan.rho[:, axis].min(), plan.rho[:, axis].max()
+        report.add(f"{joint.name} travel", f"{low:.4f} .. {high:.4f} m planned, "
+                                           f"{(low - joint.soft_min) * 1e3:.3f} / {(joint.soft_max - high) * 1e3:.3f} mm "
+                                           f"inside the soft limits")
     parallel, serial = kin.singularity_distances(machine.geometry, plan.xy, plan.rho)
     report.add("singularity margins", f"parallel {parallel.min():.3f}, serial {serial.min():.3f} "
                                       f"(refused below {machine.motion.singularity_margin:g})")
@@ -143,6 +143,14 @@ def _stream_facts(report: PreflightReport, job: Job, stream: sp.Setpoints, valid
     for name, values in (("velocity", validation.velocity), ("acceleration", validation.acceleration),
                          ("jerk", validation.jerk)):
         report.add(f"peak {name}", ", ".join(f"{j.name} {100 * v:.1f} %" for j, v in zip(machine.joints, values)))
+    sent = decode(machine, validation.targets)
+    for axis, joint in enumerate(machine.joints):
+        low, high = sent[:, axis].min(), sent[:, axis].max()
+        past = max(joint.soft_min - low, high - joint.soft_max, 0.0)
+        report.add(f"{joint.name} setpoints", f"{low:.4f} .. {high:.4f} m, {(low - joint.min) * 1e3:.4f} / "
+                                              f"{(joint.max - high) * 1e3:.4f} mm inside the travel "
+                                              f"(soft limits {joint.soft_margin * 1e3:g} mm inside it"
+                                              + (f", passed by {past * 1e9:.0f} nm between poses)" if past else ")"))
     report.add("path deviation", f"{validation.path_deviation * 1e6:.3f} um as encoded "
                                  f"(tolerance {machine.motion.path_tolerance * 1e6:g} um)")
     report.add("encoding", ", ".join(f"{d.name} {1e9 / d.counts_per_meter:.3g} nm" for d in machine.drives)

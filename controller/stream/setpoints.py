@@ -136,12 +136,28 @@ def follow(plan: Plan, machine: Machine) -> tuple[np.ndarray, np.ndarray, np.nda
         if trajectory.duration > duration * (1 + 1e-9) + 1e-12:
             raise Stretched(f"segment at t = {plan.t[first]:.4f} s stretched from {duration:.4f} to "
                             f"{trajectory.duration:.4f} s", max(needed_time_scale(plan, machine), 1.01))
+        _keep_in_travel(trajectory, machine, plan.t[first])
         follower.sample(trajectory, cycle * np.arange(1, last - first + 1),
                         p[first + 1:last + 1], v[first + 1:last + 1], a[first + 1:last + 1])
         # the next segment starts from where this one really ended (Ruckig may land a few
         # nanometres off its target; starting from the target would put a step in the stream)
         state = tuple(trajectory.at_time(duration))
     return p, v, a
+
+
+def _keep_in_travel(trajectory: Trajectory, machine: Machine, start: float) -> None:
+    """Refuse a segment whose continuous trajectory (Ruckig's exact extrema) leaves the hard travel.
+
+    The plan keeps within the soft limits; this makes sure that what the segments do
+    between the plan's poses stays within the travel, not only at the sampled cycles.
+    """
+    for axis, (joint, extrema) in enumerate(zip(machine.joints, trajectory.position_extrema)):
+        if extrema.min < joint.min or extrema.max > joint.max:
+            beyond = extrema.max if extrema.max > joint.max else extrema.min
+            raise SetpointError(f"between the poses at t = {start:.4f} and {start + trajectory.duration:.4f} s, "
+                                f"{joint.name} would reach {beyond:.9g} m, outside its travel "
+                                f"{joint.min:g}..{joint.max:g} m; raise joints.{joint.name}.soft_margin "
+                                f"(now {joint.soft_margin:g} m)")
 
 
 def needed_time_scale(plan: Plan, machine: Machine) -> float:
@@ -158,6 +174,7 @@ def approach(machine: Machine, start: np.ndarray, target: np.ndarray) -> tuple[n
     follower = Follower(machine)
     zeros = [0.0, 0.0, 0.0]
     trajectory = follower.move((list(map(float, start)), zeros, zeros), (list(map(float, target)), zeros, zeros), None)
+    _keep_in_travel(trajectory, machine, 0.0)
     cycles = int(np.ceil(trajectory.duration / machine.motion.cycle_time - 1e-9))
     times = np.minimum(machine.motion.cycle_time * np.arange(cycles + 1), trajectory.duration)
     p, v, a = (np.empty((cycles + 1, 3)) for _ in range(3))
