@@ -60,12 +60,47 @@ MACHINE_CASES = [
     ("unknown bus interface", {"interface:": "interface: pcan"}, "interface:",
      "bus.interface", r"must be one of virtual, socketcan; got 'pcan'"),
     ("cycle time negative", {"cycle_time:": "cycle_time: -0.001"}, "cycle_time:",
-     "motion.cycle_time", r"must be > 0 s, got -0.001"),
+     "motion.cycle_time", r"must be >= 0.00025 s, got -0.001"),
     ("waypoints off the cycle grid", {"waypoint_interval:": "waypoint_interval: 0.0105"}, "waypoint_interval:",
      "motion.waypoint_interval", r"must be a whole number of cycles"),
     ("counts per metre a string", {"table:    {node_id": "table:    {node_id: 1, counts_per_meter: lots, "
                                                         "following_error: 0.002}"},
      "table:    {node_id", "drives.table.counts_per_meter", r"must be a number"),
+    # what bring-up and encoding would refuse, refused with its key (issue 11, item 3)
+    ("heartbeat under a millisecond", {"heartbeat_period:": "heartbeat_period: 0.0004"}, "heartbeat_period:",
+     "bus.heartbeat_period", r"must be 0.001..65.535 s \(0x1017 holds 1..65535 ms\), got 0.0004 s"),
+    ("heartbeat over u16 ms", {"heartbeat_period:": "heartbeat_period: 70.0"}, "heartbeat_period:",
+     "bus.heartbeat_period", r"must be 0.001..65.535 s"),
+    ("following-error window over u32", {"slider_a: {node_id": "slider_a: {node_id: 2, counts_per_meter: "
+                                                                "100000000, following_error: 50.0}"},
+     "slider_a: {node_id", "drives.slider_a.following_error",
+     r"is 5000000000 counts: 0x6065 takes 1..4294967294 counts \(4294967295 switches the check off\)"),
+    ("following-error window under a count", {"slider_a: {node_id": "slider_a: {node_id: 2, counts_per_meter: "
+                                                                     "100000000, following_error: 1.0e-9}"},
+     "slider_a: {node_id", "drives.slider_a.following_error", r"is 0 counts: 0x6065 takes 1.."),
+    ("cycle time 0x60C2 cannot express", {"cycle_time:": "cycle_time: 0.000256"}, "cycle_time:",
+     "motion.cycle_time", r"0x60C2 cannot express 0.000256 s"),
+    ("cycle time of a nanosecond", {"cycle_time:": "cycle_time: 1.0e-9"}, "cycle_time:",
+     "motion.cycle_time", r"must be >= 0.00025 s, got 1e-09"),
+    ("travel beyond int32 counts", {"table:    {node_id": "table:    {node_id: 1, counts_per_meter: 3000000000, "
+                                                         "following_error: 0.0002}"},
+     "table:    {node_id", "drives.table.counts_per_meter",
+     r"the travel -1..1 m is -3e\+09..3e\+09 counts, outside int32"),
+    ("offset puts the travel beyond int32", {"slider_b: {node_id": "slider_b: {node_id: 3, counts_per_meter: "
+                                                                    "100000000, following_error: 0.002, offset: -25}"},
+     "slider_b: {node_id", "drives.slider_b.counts_per_meter", r"the travel 0..1.5 m is 2.5e\+09..2.65e\+09 counts, outside int32 \(offset -25 m\)"),
+    ("scale too coarse for the path tolerance", {"slider_b: {node_id": "slider_b: {node_id: 3, counts_per_meter: "
+                                                                        "10, following_error: 0.2}"},
+     "slider_b: {node_id", "drives.slider_b.counts_per_meter",
+     r"one count is 0.1 m: motion.path_tolerance \(1e-05 m\) must span at least 10 counts, "
+     r"so counts_per_meter must be >= 1e\+06"),
+    ("waypoints off a 2 ms cycle", {"cycle_time:": "cycle_time: 0.002"}, "waypoint_interval:",
+     "motion.waypoint_interval", r"must be a whole number of cycles \(0.002 s\), got 0.005 s: "
+                                 r"set 0.004 or 0.006 s \(or leave it out\)"),
+    ("a 400-digit link length", {"link_lengths": "link_lengths: [" + "1" * 400 + ", 1.0]"}, "link_lengths",
+     "geometry.link_lengths", r"item 1 must be a finite number within \+-1e\+12, got a number of 400 digits"),
+    ("a 400-digit feedback timeout", {"feedback_timeout_cycles:": "feedback_timeout_cycles: " + "9" * 400},
+     "feedback_timeout_cycles:", "bus.feedback_timeout_cycles", r"must be <= 1000000, got a number of 400 digits"),
 ]
 
 JOB_CASES = [
@@ -103,6 +138,25 @@ JOB_CASES = [
     ("YAML syntax", HEAD + "path:\n  - circle: {centre: [0.1, 0.55}\n", "circle", "", r"not valid YAML"),
     ("segment with two kinds", HEAD + "path:\n  - {line: {to: [0, 0], feed: 1}, arc: {}}\n", "line", "path[0]",
      r"must be one of line, arc, circle"),
+    # absurd but possible numbers: refused at once, with the limit on input named (issue 11, item 4)
+    ("a 400-digit feed", POCKET + "  - line: {to: [0.2, 0.5], feed: " + "1" * 400 + "}\n", "[0.2, 0.5]",
+     "path[1].line.feed", r"must be a finite number within \+-1e\+12, got a number of 400 digits"),
+    ("a 400-digit coordinate", POCKET + "  - line: {to: [" + "1" * 400 + ", 0.5], feed: 0.05}\n", "1111",
+     "path[1].line.to", r"item 1 must be a finite number within \+-1e\+12"),
+    ("a 5000-digit number", POCKET + "  - line: {to: [0.2, 0.5], feed: " + "1" * 5000 + "}\n", None, "",
+     r"not valid YAML: an integer of more digits than Python reads"),
+    ("a feed of a nanometre a second", POCKET + "  - line: {to: [0.2, 0.5], feed: 1.0e-9}\n", "[0.2, 0.5]",
+     "path[1].line", r"the path takes at least 1e\+08 s up to here: more than MAX_JOB_DURATION, 3600 s"),
+    ("a line of 1e8 m", HEAD + "start: [0.0, 0.4]\npath:\n  - line: {to: [1.0e+8, 0.4], feed: 1000.0}\n",
+     "line:", "path[0].line", r"the path takes at least 100000 s up to here: more than MAX_JOB_DURATION"),
+    ("a line of 1e8 m at a feed it never reaches", HEAD + "start: [0.0, 0.4]\npath:\n"
+                                                          "  - line: {to: [1.0e+8, 0.4], feed: 1.0e+11}\n",
+     "line:", "path[0].line", r"the path takes at least 14142.1 s up to here: more than MAX_JOB_DURATION"),
+    ("a duration of 1e9 s", HEAD + "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 1.0e+9}\n",
+     "circle", "path[0].circle.duration", r"must be <= 3600 s, got 1e\+09"),
+    ("more cycles than MAX_CYCLES", POCKET + "  - line: {to: [0.2, 0.6], feed: 0.0001}\n", "[0.2, 0.6]",
+     "path[1].line", r"the path takes at least 2004 s up to here: 2e\+06 cycles of 1 ms, more than MAX_CYCLES, "
+                     r"2,000,000"),
 ]
 
 

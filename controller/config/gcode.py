@@ -67,6 +67,7 @@ from pathlib import Path as FilePath
 
 import yaml
 
+from orthoglide.config.limits import MAX_MAGNITUDE
 from orthoglide.config.yamlfile import ConfigError, Section, read_text
 from orthoglide.model.path import Arc, Line, Segment
 from orthoglide.model.profile import PathLimits
@@ -207,22 +208,27 @@ def _metres(point_mm: tuple[float, float]) -> tuple[float, float]:
 # -- one line into words ------------------------------------------------------------------
 
 def _strip_comments(raw: str, fail: Fail) -> str:
-    """The line without its ( ... ) comments and without what follows a ';'."""
+    """The line without its ( ... ) comments and without what follows a ';'.
+
+    One pass from left to right, each search starting where the last one ended, so
+    that a line of many comments takes linear time.
+    """
     kept = []
-    rest = raw
-    while rest:
-        semicolon, paren = rest.find(";"), rest.find("(")
-        if semicolon != -1 and (paren == -1 or semicolon < paren):
-            kept.append(rest[:semicolon])
+    position = 0
+    while True:
+        paren = raw.find("(", position)
+        end = len(raw) if paren == -1 else paren
+        semicolon = raw.find(";", position, end)
+        if semicolon != -1:
+            kept.append(raw[position:semicolon])
             break
+        kept.append(raw[position:end])
         if paren == -1:
-            kept.append(rest)
             break
-        close = rest.find(")", paren)
+        close = raw.find(")", paren)
         if close == -1:
             raise fail("comment '(' is not closed on its line")
-        kept.append(rest[:paren])
-        rest = rest[close + 1:]
+        position = close + 1
     return "".join(kept)
 
 
@@ -241,7 +247,10 @@ def _words(raw: str, fail: Fail) -> tuple[list[Word], bool]:
                 raise fail(f"word {rest[0]} has no number")
             raise fail(f"cannot read '{rest}': a word is a letter and a number, e.g. X12.5 "
                        "(no parameters or expressions)")
-        words.append(Word(match[1], float(match[2]), match[0]))
+        value = float(match[2])
+        if not abs(value) <= MAX_MAGNITUDE:
+            raise fail(f"word {match[1]} has a number beyond +-{MAX_MAGNITUDE:g}")
+        words.append(Word(match[1], value, match[0]))
         position = match.end()
     ended = False
     for word in words:

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path as FilePath
 
+from orthoglide.config.limits import MAX_CYCLES, MAX_JOB_DURATION
 from orthoglide.config.yamlfile import ConfigError, Section, load_section
 from orthoglide.config.machine import Machine, load_machine
 from orthoglide.model.path import Arc, Line, Path, Segment
@@ -39,7 +40,7 @@ def _feed(section: Section, length: float, limits: PathLimits) -> float:
     if "duration" in section and "feed" in section:
         raise section.error("duration", "give either feed or duration, not both")
     if "duration" in section:
-        duration = section.number("duration", above=0.0, unit="s")
+        duration = section.number("duration", above=0.0, max=MAX_JOB_DURATION, unit="s")
         try:
             return feed_for_duration(length, duration, limits)
         except ValueError as exc:
@@ -104,14 +105,17 @@ def _circle(section: Section, start: tuple[float, float] | None, limits: PathLim
 _SEGMENT_READERS = {"line": _line, "arc": _arc, "circle": _circle}
 
 
-def _segments(root: Section, limits: PathLimits) -> tuple[Segment, ...]:
+def _segments(root: Section, limits: PathLimits, cycle_time: float) -> tuple[Segment, ...]:
     start = root.vector("start", 2, None)
     if "gcode" in root:
         if "path" in root:
             raise root.error("gcode", "give either path or gcode, not both")
         from orthoglide.config.gcode import read_gcode_section
-        return read_gcode_section(root.section("gcode"), start, limits)
+        segments = read_gcode_section(root.section("gcode"), start, limits)
+        _check_duration(segments, limits, cycle_time, lambda i, message: root.error("gcode", f"move {i + 1}: {message}"))
+        return segments
     segments: list[Segment] = []
+    where: list[tuple[int | None, str]] = []
     for index, item, line in root.sequence("path"):
         entry = Section(item, root.file, f"path[{index}]", line) if isinstance(item, dict) else None
         if entry is None or len(item) != 1:
@@ -128,7 +132,31 @@ def _segments(root: Section, limits: PathLimits) -> tuple[Segment, ...]:
         if here is None and kind != "circle":
             raise root.error("start", f"is needed: path[{index}] is a {kind}, which starts where the path is")
         segments.append(_SEGMENT_READERS[kind](body, here, limits))
+        where.append((line, f"path[{index}].{kind}"))
+    _check_duration(tuple(segments), limits, cycle_time, lambda i, message: ConfigError(root.file, *where[i], message))
     return tuple(segments)
+
+
+def _check_duration(segments: tuple[Segment, ...], limits: PathLimits, cycle_time: float, error_at) -> None:
+    """Refuse a path past the limits on input (`MAX_JOB_DURATION`, `MAX_CYCLES`), at the
+    segment that crosses them, before any planning asks for that many samples.
+
+    The path up to a segment takes at least as long as each of: sum(length / feed) (no
+    segment is faster than its feed), 2 sqrt(length / a) (bang-bang acceleration from
+    rest to rest) and (32 length / j)^(1/3) (bang-bang jerk).
+    """
+    time_at_feeds = length = 0.0
+    for index, segment in enumerate(segments):
+        time_at_feeds += segment.length / segment.feed
+        length += segment.length
+        least = max(time_at_feeds, 2.0 * math.sqrt(length / limits.max_acceleration),
+                    (32.0 * length / limits.max_jerk) ** (1.0 / 3.0))
+        cycles = least / cycle_time
+        if least > MAX_JOB_DURATION or cycles > MAX_CYCLES:
+            what = (f"more than MAX_JOB_DURATION, {MAX_JOB_DURATION:g} s" if least > MAX_JOB_DURATION
+                    else f"{cycles:.3g} cycles of {cycle_time * 1e3:g} ms, more than MAX_CYCLES, {MAX_CYCLES:,}")
+            raise error_at(index, f"the path takes at least {least:.6g} s up to here: {what} "
+                                  "(see the README's limits on input)")
 
 
 def load_job(path: str | FilePath) -> Job:
@@ -150,6 +178,6 @@ def load_job(path: str | FilePath) -> Job:
             raise root.error("initial_table_position",
                              f"must be within the table's travel {table.min:g}..{table.max:g} m, got {initial:g}")
     limits = PathLimits(machine.motion.max_path_acceleration, machine.motion.max_path_jerk)
-    segments = _segments(root, limits)
+    segments = _segments(root, limits, machine.motion.cycle_time)
     root.done()
     return Job(str(path), machine, strategy, Path(segments), initial)

@@ -6,15 +6,23 @@ always ordered (table, slider_a, slider_b), matching rho = (rho1, rho2, rho3).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from orthoglide.config.limits import MIN_CYCLE_TIME
 from orthoglide.config.yamlfile import ConfigError, Section, load_section
+from orthoglide.drivers import cia402
+from orthoglide.drivers.scaling import ScalingError, to_counts
 from orthoglide.model.kinematics import Geometry, unit
 
 JOINT_NAMES = ("table", "slider_a", "slider_b")
+DEFAULT_WAYPOINT_INTERVAL = 0.005     # s, when the file does not say: rounded to whole cycles
+#: the rule for a drive's scale: path_tolerance must span at least this many counts of
+#: every drive, so that rounding to counts (half a count per joint) uses a small part of it
+COUNTS_PER_PATH_TOLERANCE = 10
 
 
 @dataclass(frozen=True)
@@ -180,21 +188,41 @@ def _bus(root: Section) -> Bus:
         bus.string("channel", "orthoglide"),
         bus.integer("bitrate", 1_000_000, min=10_000, max=1_000_000),
         bus.number("load_ceiling", 0.70, above=0.0, max=1.0),
-        bus.number("heartbeat_period", 0.1, above=0.0, unit="s"),
-        bus.integer("feedback_timeout_cycles", 5, min=1),
+        _heartbeat_period(bus),
+        bus.integer("feedback_timeout_cycles", 5, min=1, max=1_000_000),
     )
     bus.done()
     return result
 
 
+def _heartbeat_period(bus: Section) -> float:
+    """The drives' heartbeat period, which 0x1017 carries as whole milliseconds (u16)."""
+    most = (1 << cia402.PRODUCER_HEARTBEAT_TIME.bits) - 1
+    period = bus.number("heartbeat_period", 0.1, above=0.0, unit="s")
+    if not 1 <= round(period * 1000) <= most:
+        raise bus.error("heartbeat_period", f"must be 0.001..{most / 1000:g} s (0x1017 holds 1..{most} ms), "
+                        f"got {period:g} s")
+    return period
+
+
 def _motion(root: Section) -> Motion:
     motion = root.section("motion", None)
-    cycle = motion.number("cycle_time", 0.001, above=0.0, max=0.1, unit="s")
-    waypoint = motion.number("waypoint_interval", 0.005, above=0.0, max=1.0, unit="s")
+    cycle = motion.number("cycle_time", 0.001, min=MIN_CYCLE_TIME, max=0.1, unit="s")
+    try:
+        cia402.interpolation_period(cycle)
+    except ValueError:
+        raise motion.error("cycle_time", f"0x60C2 cannot express {cycle:g} s: it must be n * 10^-k s "
+                           "with n 1..255 and k 0..6, e.g. 0.001 or 0.0025") from None
+    if "waypoint_interval" in motion:
+        waypoint = motion.number("waypoint_interval", above=0.0, max=1.0, unit="s")
+    else:                   # the default follows the cycle: the whole number of cycles nearest 5 ms
+        waypoint = max(1, round(DEFAULT_WAYPOINT_INTERVAL / cycle)) * cycle
     ratio = waypoint / cycle
     if abs(ratio - round(ratio)) > 1e-9 * ratio:
-        raise motion.error("waypoint_interval", f"must be a whole number of cycles "
-                           f"({cycle:g} s), got {waypoint:g} s")
+        near = sorted({max(1, math.floor(ratio)), math.ceil(ratio)})
+        raise motion.error("waypoint_interval", f"must be a whole number of cycles ({cycle:g} s), got "
+                           f"{waypoint:g} s: set {' or '.join(f'{n * cycle:g}' for n in near)} s "
+                           "(or leave it out)")
     result = Motion(
         cycle, waypoint,
         motion.number("path_tolerance", 10e-6, above=0.0, unit="m"),
@@ -212,8 +240,37 @@ def load_machine(path: str | Path) -> Machine:
     joints = _joints(root)
     machine = Machine(str(path), _geometry(root), joints, _drives(root), _bus(root), _motion(root),
                       _home(root, joints))
+    _check_encoding(root, machine)
     root.done()
     return machine
+
+
+def _check_encoding(root: Section, machine: Machine) -> None:
+    """What bring-up and encoding will enforce, refused here with its key: every position
+    of the travel in int32 counts, the following-error window in 0x6065 (u32, below the
+    value that switches the drive's check off, and at least a count), and a scale fine
+    enough for `path_tolerance` (`COUNTS_PER_PATH_TOLERANCE`)."""
+    drives = root.section("drives")
+    tolerance = machine.motion.path_tolerance
+    for joint, drive in zip(machine.joints, machine.drives):
+        section = drives.section(drive.name)
+        try:
+            to_counts(np.array([joint.min, joint.max]), drive.counts_per_meter, drive.sign, drive.offset)
+        except ScalingError:
+            ends = [drive.sign * (x - drive.offset) * drive.counts_per_meter for x in (joint.min, joint.max)]
+            raise section.error("counts_per_meter", f"the travel {joint.min:g}..{joint.max:g} m is "
+                                f"{min(ends):.6g}..{max(ends):.6g} counts, outside int32 (offset {drive.offset:g} m): "
+                                "counts_per_meter or offset is wrong") from None
+        window = round(drive.following_error * drive.counts_per_meter)
+        if not 1 <= window < cia402.FOLLOWING_ERROR_WINDOW_OFF:
+            raise section.error("following_error", f"is {window} counts: 0x6065 takes 1.."
+                                f"{cia402.FOLLOWING_ERROR_WINDOW_OFF - 1} counts "
+                                f"({cia402.FOLLOWING_ERROR_WINDOW_OFF} switches the check off)")
+        if tolerance * drive.counts_per_meter < COUNTS_PER_PATH_TOLERANCE:
+            raise section.error("counts_per_meter", f"one count is {1 / drive.counts_per_meter:.3g} m: "
+                                f"motion.path_tolerance ({tolerance:g} m) must span at least "
+                                f"{COUNTS_PER_PATH_TOLERANCE} counts, so counts_per_meter must be >= "
+                                f"{COUNTS_PER_PATH_TOLERANCE / tolerance:g}")
 
 
 def _home(root: Section, joints: tuple[Joint, ...]) -> np.ndarray | None:

@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
+import stat
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import yaml
+
+from orthoglide.config.limits import MAX_FILE_BYTES, MAX_MAGNITUDE
 
 
 class ConfigError(Exception):
@@ -89,21 +93,41 @@ def parse_yaml(text: str, file: str | Path) -> Any:
         raise ConfigError(file, line, "", f"not valid YAML: {exc.problem or exc.context}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(file, None, "", f"not valid YAML: {exc}") from None
+    except ValueError:               # an integer of more digits than Python converts
+        raise ConfigError(file, None, "", "not valid YAML: an integer of more digits than Python reads "
+                          "(sys.get_int_max_str_digits())") from None
 
 
 def read_text(path: str | Path, display: str | Path | None = None) -> str:
-    """Read a config file, turning every OS error into one clear line."""
+    """Read a config file, turning every OS error into one clear line.
+
+    Only a regular file is read (a FIFO would block, a device never end), and at most
+    `MAX_FILE_BYTES` of it; a UTF-8 byte-order mark is dropped.
+    """
     shown = display if display is not None else path
     try:
-        return Path(path).read_text(encoding="utf-8")
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except FileNotFoundError:
         raise ConfigError(shown, None, "", "file not found") from None
-    except IsADirectoryError:
-        raise ConfigError(shown, None, "", "is a directory, not a file") from None
-    except UnicodeDecodeError:
-        raise ConfigError(shown, None, "", "not a UTF-8 text file") from None
     except OSError as exc:
         raise ConfigError(shown, None, "", f"cannot be read: {exc.strerror}") from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        raise ConfigError(shown, None, "", "is a directory, not a file" if stat.S_ISDIR(mode)
+                          else "is not a regular file (a pipe or a device?)")
+    with os.fdopen(fd, "rb") as f:
+        try:
+            data = f.read(MAX_FILE_BYTES + 1)
+        except OSError as exc:
+            raise ConfigError(shown, None, "", f"cannot be read: {exc.strerror}") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise ConfigError(shown, None, "", f"is larger than {MAX_FILE_BYTES // 2**20} MiB "
+                          "(MAX_FILE_BYTES, see the README's limits on input)")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise ConfigError(shown, None, "", "not a UTF-8 text file") from None
 
 
 def load_section(path: str | Path) -> "Section":
@@ -118,11 +142,22 @@ def load_section(path: str | Path) -> "Section":
 _MISSING = object()
 
 
+def _finite(value: int | float) -> float | None:
+    """The number as a float, or None if it is not finite or beyond `MAX_MAGNITUDE`
+    (a 400-digit integer included: Python's float() would raise OverflowError)."""
+    if isinstance(value, int) and abs(value) > MAX_MAGNITUDE:
+        return None
+    number = float(value)
+    return number if math.isfinite(number) and abs(number) <= MAX_MAGNITUDE else None
+
+
 def _type_name(value: Any) -> str:
     if value is None:
         return "nothing"
     if isinstance(value, bool):
         return f"a boolean ({value})"
+    if isinstance(value, int) and abs(value) > MAX_MAGNITUDE:
+        return f"a number of {len(str(abs(value)))} digits"
     if isinstance(value, (int, float)):
         return f"a number ({value})"
     if isinstance(value, str):
@@ -190,9 +225,10 @@ class Section:
                       unit: str = "") -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"must be a number, got {_type_name(value)}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise self.error(key, f"must be a finite number, got {value}")
+        number = _finite(value)
+        if number is None:
+            raise self.error(key, f"must be a finite number within +-{MAX_MAGNITUDE:g}, got {_type_name(value)}")
+        value = number
         suffix = f" {unit}" if unit else ""
         if above is not None and not value > above:
             raise self.error(key, f"must be > {above:g}{suffix}, got {value:g}")
@@ -209,10 +245,10 @@ class Section:
             return value
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(key, f"must be a whole number, got {_type_name(value)}")
-        if min is not None and value < min:
-            raise self.error(key, f"must be >= {min}, got {value}")
-        if max is not None and value > max:
-            raise self.error(key, f"must be <= {max}, got {value}")
+        if min is not None and value < min or max is not None and value > max:
+            shown = value if abs(value) <= MAX_MAGNITUDE else _type_name(value)
+            raise self.error(key, f"must be >= {min}, got {shown}" if min is not None and value < min
+                             else f"must be <= {max}, got {shown}")
         return value
 
     def string(self, key: str, default: Any = _MISSING, *, choices: tuple[str, ...] | None = None) -> str:
@@ -244,11 +280,13 @@ class Section:
                              + (f" of {len(value)}" if isinstance(value, list) else ""))
         numbers = []
         for i, item in enumerate(value):
-            if isinstance(item, bool) or not isinstance(item, (int, float)) or not math.isfinite(item):
-                raise self.error(key, f"item {i + 1} must be a finite number, got {_type_name(item)}")
-            if check is not None and (message := check(i, float(item))):
+            number = None if isinstance(item, bool) or not isinstance(item, (int, float)) else _finite(item)
+            if number is None:
+                raise self.error(key, f"item {i + 1} must be a finite number within +-{MAX_MAGNITUDE:g}, "
+                                 f"got {_type_name(item)}")
+            if check is not None and (message := check(i, number)):
                 raise self.error(key, message)
-            numbers.append(float(item))
+            numbers.append(number)
         return tuple(numbers)
 
     def section(self, key: str, default: Any = _MISSING) -> "Section":

@@ -14,8 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 from ruckig import RuckigError, Trajectory
 
+from orthoglide.config.limits import MAX_JOB_DURATION
 from orthoglide.model.path import Path
 from orthoglide.model.profile import PathLimits, monotonic, profile
+
+
+class TimeLawError(ValueError):
+    """A path no time law is built for: one beyond the limits on input."""
 
 
 @dataclass(frozen=True)
@@ -73,9 +78,14 @@ def build_time_law(path: Path, limits: PathLimits) -> TimeLaw:
     moves: list[Trajectory] = []
     for i in range(count):
         while (move := _move(path, i, speed[i], speed[i + 1], feeds[i], limits)) is None:
+            if speed[i + 1] == 0.0:
+                raise TimeLawError(f"segment {i + 1}: no jerk-limited move along it ends at rest")
             speed[i + 1] = 0.0 if speed[i + 1] < 1e-9 else 0.8 * speed[i + 1]
         moves.append(move)
     starts = np.concatenate([[0.0], np.cumsum([m.duration for m in moves])])
+    if not starts[-1] <= MAX_JOB_DURATION:
+        raise TimeLawError(f"the path takes {starts[-1]:.6g} s at its feeds, more than MAX_JOB_DURATION, "
+                           f"{MAX_JOB_DURATION:g} s (see the README's limits on input)")
     return TimeLaw(starts[:-1], tuple(moves), float(starts[-1]))
 
 
