@@ -1,7 +1,10 @@
 """The `orthoglide` command: a thin shell over the controller's Python API.
 
-Every user mistake (a bad file, an unreachable path, a refused job) ends as one line
-`error: ...` on stderr and exit status 2; only the CLI prints.
+Every expected failure ends as one line `error: ...` on stderr, turned into its exit
+status in one place (`_failure`): 2 for bad input (a bad file, an unreachable path, a
+refused job, a bus or file that cannot be opened), 1 for a fault while running, 130 /
+143 for SIGINT / SIGTERM. Anything else is a bug: one line saying so and exit 1, with
+its traceback under -v. Only the CLI prints.
 """
 
 from __future__ import annotations
@@ -9,7 +12,10 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
+import threading
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +24,20 @@ from orthoglide.config.yamlfile import ConfigError
 from orthoglide.data import DEFAULT_MACHINE, shipped
 from orthoglide.config.job import STRATEGIES, load_job
 from orthoglide.plan.planner import PlanError, plan_job, write_csv
+from orthoglide.plan.timelaw import TimeLawError
 
+EXIT_FAULT = 1
 EXIT_USAGE = 2
+EXIT_SIGINT = 130
+EXIT_SIGTERM = 143
 
 
 class UserError(Exception):
     """A refusal to report as one line, exit status 2."""
+
+
+class Terminated(Exception):
+    """SIGTERM outside the servo loop (which turns it into a controlled stop itself)."""
 
 
 def _job(args):
@@ -32,10 +46,7 @@ def _job(args):
 
 def cmd_plan(args) -> int:
     job = _job(args)
-    try:
-        plan = plan_job(job, args.strategy)
-    except PlanError as exc:
-        raise UserError(f"{args.job}: {exc}") from None
+    plan = plan_job(job, args.strategy)
     if args.out:
         write_csv(plan, args.out)
     worst = plan.worst
@@ -58,8 +69,13 @@ def cmd_compare(args) -> int:
 
     job = _job(args)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {exc.filename}: cannot make the directory: {exc.strerror}") from None
     results = compare_strategies(job)
+    if all(result.plan is None for result in results):
+        raise UserError(f"{args.job}: no strategy can plan the job; {results[0].strategy}: {results[0].problems[0]}")
     write_summary(results, out / "summary.csv")
     print(f"{'strategy':<11} {'max':>9} {'mean':>9} {'p95':>9}  feasible")
     for result in results:
@@ -83,8 +99,12 @@ def _start_pose(args, job):
             pose = np.array([float(v) for v in args.start.split(",")])
         except ValueError:
             pose = np.empty(0)
-        if pose.shape != (3,):
+        if pose.shape != (3,) or not np.isfinite(pose).all():
             raise UserError(f"--from: give three joint positions in metres, e.g. 0,0.75,0.75; got '{args.start}'")
+        for joint, value in zip(job.machine.joints, pose):
+            if not joint.min <= value <= joint.max:
+                raise UserError(f"--from: {joint.name} at {value:g} m is outside its travel "
+                                f"{joint.min:g}..{joint.max:g} m")
         return pose
     return job.machine.home
 
@@ -92,12 +112,9 @@ def _start_pose(args, job):
 def _setpoints(args, job):
     from orthoglide.stream import setpoints
 
-    try:
-        plan = plan_job(job, args.strategy)
-        stream = setpoints.generate(job, _start_pose(args, job), plan)
-        report = setpoints.validate(stream, job.machine)
-    except (PlanError, setpoints.SetpointError) as exc:
-        raise UserError(f"{args.job}: {exc}") from None
+    plan = plan_job(job, args.strategy)
+    stream = setpoints.generate(job, _start_pose(args, job), plan)
+    report = setpoints.validate(stream, job.machine)
     return stream, report
 
 
@@ -155,13 +172,26 @@ def cmd_bench(args) -> int:
 def cmd_run(args) -> int:
     from datetime import datetime
 
-    from orthoglide.run.run import RunFailed, RunRefused, run_job
+    from orthoglide.run.run import run_job
+    from orthoglide.servo.runlog import holds_run_log, new_run_directory
 
     job = _job(args)
     bus = job.machine.bus
     interface = args.bus or bus.interface
     channel = args.channel or (bus.channel if interface == bus.interface else "vcan0")
-    log_dir = Path(args.log) if args.log else Path("runs") / datetime.now().strftime("%Y%m%d-%H%M%S")
+    args.bus_name = f"--bus {interface} --channel {channel}"
+    if args.log:
+        log_dir = Path(args.log)
+        if holds_run_log(log_dir) and not args.overwrite:
+            raise UserError(f"--log {log_dir}: holds a run log already (give --overwrite to replace it)")
+    try:
+        if args.log:
+            log_dir.mkdir(parents=True, exist_ok=True)
+        else:
+            log_dir = new_run_directory("runs", datetime.now().strftime("%Y%m%d-%H%M%S"))
+    except OSError as exc:
+        raise UserError(f"--log {exc.filename}: cannot make the run log directory: {exc.strerror}") from None
+    args.log_dir = log_dir
     cycle = job.machine.motion.cycle_time
     tty = sys.stderr.isatty()
     last = [0.0]
@@ -178,13 +208,9 @@ def cmd_run(args) -> int:
     try:
         result = run_job(job, interface=interface, channel=channel, log_dir=log_dir, progress=progress,
                          realtime=not args.no_realtime)
-    except RunRefused as exc:
-        raise UserError(f"{args.job}: refused: {exc}") from None
-    except RunFailed as exc:
+    finally:
         if tty:
             print(file=sys.stderr)
-        print(f"error: {args.job}: {exc}; all drives stopped; log in {log_dir}", file=sys.stderr)
-        return 1
     if tty:
         print(file=sys.stderr)
     loop = result.loop
@@ -195,7 +221,9 @@ def cmd_run(args) -> int:
     print("worst following error: " + ", ".join(f"{j.name} {1e3 * e:.3f} mm"
                                                  for j, e in zip(job.machine.joints, loop.worst_following_error)))
     print(f"log: {result.log_dir}")
-    return 130 if loop.outcome == "stopped" else 0
+    if loop.outcome == "stopped":
+        return EXIT_SIGTERM if "SIGTERM" in loop.reason else EXIT_SIGINT
+    return 0
 
 
 def cmd_sim_drives(args) -> int:
@@ -205,7 +233,11 @@ def cmd_sim_drives(args) -> int:
     from orthoglide.run.run import home_counts_of
 
     machine = load_machine(args.machine)
-    nodes = [int(n) for n in args.nodes.split(",")] if args.nodes else [d.node_id for d in machine.drives]
+    try:
+        nodes = [int(n) for n in args.nodes.split(",")] if args.nodes else [d.node_id for d in machine.drives]
+    except ValueError:
+        raise UserError(f"--nodes: give node ids separated by commas, e.g. 1,2,3; got '{args.nodes}'") from None
+    args.bus_name = f"--bus {args.bus} --channel {args.channel}"
     known = {d.node_id: i for i, d in enumerate(machine.drives)}
     positions = home_counts_of(machine)
     for node in nodes:
@@ -248,7 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("job")
     run.add_argument("--bus", choices=("virtual", "socketcan"), help="override the machine file's bus")
     run.add_argument("--channel", help="bus channel, e.g. vcan0 or can0")
-    run.add_argument("--log", help="run log directory (default runs/DATE-TIME)")
+    run.add_argument("--log", help="run log directory (default runs/DATE-TIME, made unique)")
+    run.add_argument("--overwrite", action="store_true", help="replace the run log already in --log")
     run.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO and locked memory")
     run.set_defaults(run=cmd_run)
 
@@ -267,6 +300,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _failure(exc: BaseException, args) -> tuple[int, str] | None:
+    """The exit status and the one line for an expected failure; None for a bug."""
+    from orthoglide.drivers.drive import DriveError
+    from orthoglide.run.run import RunFailed, RunRefused
+    from orthoglide.stream.setpoints import SetpointError
+    import can
+
+    job = f"{args.job}: " if getattr(args, "job", None) else ""
+    if isinstance(exc, (ConfigError, UserError)):
+        return EXIT_USAGE, str(exc)
+    if isinstance(exc, (PlanError, SetpointError, TimeLawError)):
+        return EXIT_USAGE, f"{job}{exc}"
+    if isinstance(exc, RunRefused):
+        return EXIT_USAGE, f"{job}refused: {exc}"
+    if isinstance(exc, (RunFailed, DriveError)):
+        where = f"; log in {args.log_dir}" if getattr(args, "log_dir", None) else ""
+        return EXIT_FAULT, f"{job}{exc}; all drives stopped{where}"
+    if isinstance(exc, KeyboardInterrupt):
+        return EXIT_SIGINT, "interrupted"
+    if isinstance(exc, Terminated):
+        return EXIT_SIGTERM, "terminated"
+    if isinstance(exc, OSError) and exc.filename is not None:
+        return EXIT_USAGE, f"{exc.filename}: {exc.strerror or exc}"
+    if isinstance(exc, (OSError, can.CanError)) and getattr(args, "bus_name", None):
+        return EXIT_USAGE, f"{args.bus_name}: cannot open the bus: {getattr(exc, 'strerror', None) or exc}"
+    return None
+
+
+def _terminate(signum, frame):
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     console = logging.StreamHandler()
@@ -274,17 +339,26 @@ def main(argv: list[str] | None = None) -> int:
     console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     logging.basicConfig(level=console.level, handlers=[console])
     np.seterr(all="ignore")
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         return args.run(args)
-    except (ConfigError, UserError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
     except BrokenPipeError:                 # e.g. `orthoglide check JOB | head`
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except (Exception, KeyboardInterrupt) as exc:
+        failure = _failure(exc, args)
+        if failure is None:
+            if args.verbose:
+                traceback.print_exc()
+            print(f"error: a bug in orthoglide: {type(exc).__name__}: {exc} "
+                  "(run with -v for the traceback, and please report it)", file=sys.stderr)
+            return EXIT_FAULT
+        print(f"error: {failure[1]}", file=sys.stderr)
+        return failure[0]
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

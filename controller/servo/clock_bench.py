@@ -26,6 +26,7 @@ import logging
 import time
 from dataclasses import asdict
 
+from orthoglide.config.limits import MAX_CYCLES
 from orthoglide.servo.clock import CycleClock, CycleStats, realtime_restore, realtime_setup
 
 DEFAULT_PRIORITY = 80
@@ -123,10 +124,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-realtime", action="store_true",
                         help="run the project loop without SCHED_FIFO and mlockall")
     args = parser.parse_args(argv)
-    if args.period <= 0:
-        parser.error(f"--period must be > 0 s, got {args.period:g}")
-    if args.cycles < 1:
-        parser.error(f"--cycles must be >= 1, got {args.cycles}")
+    if not 0 < args.period <= 1.0:
+        parser.error(f"--period must be > 0 and <= 1 s, got {args.period:g}")
+    if not 1 <= args.cycles <= MAX_CYCLES:
+        parser.error(f"--cycles must be 1..{MAX_CYCLES} (MAX_CYCLES), got {args.cycles}")
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     result = bench(args.period, args.cycles, use_realtime=not args.no_realtime)

@@ -31,6 +31,32 @@ FEEDBACK_COLUMNS = ("grid_cycle", "lateness_us", "sent1", "sent2", "sent3", "sta
 FLUSH_PERIOD = 0.2            # s between writes of the writer thread
 
 
+RUN_LOG_FILES = ("bus.log", "setpoints.csv", "feedback.csv", "events.log", "summary.json")
+
+
+def new_run_directory(parent: str | Path, name: str) -> Path:
+    """A directory of its own for one run: `parent/name`, else `name-2`, `name-3`, ...
+
+    Each is created exclusively (mkdir fails if it exists), so two runs started in the
+    same second never share a directory.
+    """
+    parent = Path(parent)
+    parent.mkdir(parents=True, exist_ok=True)
+    for n in range(1, 1000):
+        candidate = parent / (name if n == 1 else f"{name}-{n}")
+        try:
+            candidate.mkdir()
+        except FileExistsError:
+            continue
+        return candidate
+    raise FileExistsError(17, "999 run logs of that name exist", str(parent / name))
+
+
+def holds_run_log(directory: str | Path) -> bool:
+    """True when `directory` holds any file of a run log (which a new run would overwrite)."""
+    return any((Path(directory) / name).exists() for name in RUN_LOG_FILES)
+
+
 class BusCapture(can.CanutilsLogWriter):
     """candump-format capture that flushes at most `FLUSH_PERIOD` after each frame."""
 
