@@ -62,6 +62,7 @@ class RunResult:
     loop: LoopResult
     stream: sp.Setpoints
     log_dir: Path
+    stop_signal: int | None = None      # the signal that asked for the stop, if one did
 
 
 Progress = Callable[[int, int, np.ndarray, int, int], None]   # (cycles, total, worst error m, late, missed)
@@ -149,7 +150,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
                        faults=[str(f) for f in group.faults.log])
     if result.outcome is Outcome.FAULT:
         raise RunFailed(result.reason)
-    return RunResult(result, stream, log_dir)
+    return RunResult(result, stream, log_dir, stop.signal)
 
 
 def stop_targets(machine: Machine, stream: sp.Setpoints, row: int) -> np.ndarray:
@@ -221,7 +222,7 @@ class _signals:
 
     def __enter__(self):
         for signum, name in ((signal.SIGINT, "interrupted (SIGINT)"), (signal.SIGTERM, "terminated (SIGTERM)")):
-            self.previous[signum] = signal.signal(signum, lambda *_, n=name: self.stop(n))
+            self.previous[signum] = signal.signal(signum, lambda *_, n=name, s=signum: self.stop(n, s))
         return self
 
     def __exit__(self, *exc):

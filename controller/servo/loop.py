@@ -60,10 +60,11 @@ class StopRequest:
 
     def __init__(self):
         self.reason: str | None = None
+        self.signal: int | None = None      # the signal that asked, if one did
 
-    def __call__(self, reason: str) -> None:
+    def __call__(self, reason: str, signum: int | None = None) -> None:
         if self.reason is None:
-            self.reason = reason
+            self.reason, self.signal = reason, signum
 
 
 @dataclass(frozen=True)
