@@ -183,3 +183,21 @@ def test_compare_writes_the_summary_and_the_figures(tmp_path, capsys):
     assert float(fixed["max"]) > 50 and fixed["feasible"] == "True"
     for name in ("paths.png", "joints.png", "kappa.png", "kappa_per_strategy.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_optimal_with_an_initial_table_position_is_refused_for_that_reason(job_files, capsys):
+    """optimal picks the first pose too: a given start cannot be kept, and no pose jumps to get there."""
+    from orthoglide.cli.main import main
+    path = job_files("machine: machine.yaml\nstrategy: optimal\ninitial_table_position: 0.5\n"
+                     "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10.0}\n")
+    with pytest.raises(PlanError, match="initial_table_position .* cannot be kept"):
+        plan_job(load_job(path))
+    assert main(["check", str(path)]) == 2
+    out = capsys.readouterr().out
+    assert "initial_table_position (0.5 m) cannot be kept" in out and "feed" not in out
+    job = load_job(path)
+    table = job.machine.joints[0]
+    for strategy in ("fixed", "least_norm", "global"):        # the others start where they are told, no jump
+        plan = plan_job(job, strategy)
+        assert plan.rho[0, 0] == pytest.approx(0.5, abs=1e-9)
+        assert np.abs(np.diff(plan.rho[:, 0])).max() <= table.max_velocity * job.machine.motion.cycle_time

@@ -76,6 +76,10 @@ def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None
     t = sample_times(law.duration, step or machine.motion.cycle_time)
     s, _, _ = law.sample(t)
     xy = path.point(s)
+    if strategy == "optimal" and job.initial_table_position is not None:
+        raise PlanError(f"optimal chooses the table position at every path point, the first included: "
+                        f"initial_table_position ({job.initial_table_position:g} m) cannot be kept (the approach "
+                        f"move takes the machine to the first pose); give it with fixed, least_norm or global")
     start = _start_table_position(job, xy[:1])
     notes: list[str] = []
     if strategy == "fixed":
@@ -88,8 +92,6 @@ def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None
         rho1 = _global(job, law, t, start, notes)
     else:
         raise PlanError(f"unknown strategy '{strategy}'")
-    if strategy == "optimal" and job.initial_table_position is not None:
-        rho1[0] = start
     rho = kin.inverse(machine.geometry, xy, rho1)
     _check_poses(machine, t, xy, rho, strategy)
     k = kin.kappa(machine.geometry, xy, rho, with_table=strategy != "fixed")

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from orthoglide.config.job import Job
+from orthoglide.config.limits import MAX_CYCLES
 from orthoglide.drivers.busload import BusLoadError, check_load, csp_payload_sizes, load
 from orthoglide.drivers.drive import csp_configuration
 from orthoglide.model import kinematics as kin
@@ -58,6 +59,9 @@ def slowed_stream(job: Job, start_pose: np.ndarray | None, plan: Plan) -> sp.Set
             if scale > sp.MAX_TIME_SCALE:
                 raise sp.SetpointError(f"the job needs to run more than {sp.MAX_TIME_SCALE:g} times slower than "
                                        f"planned to fit the joints' limits; lower the feed or the path's duration")
+            if planned_duration * scale / job.machine.motion.cycle_time > MAX_CYCLES:
+                raise sp.SetpointError(f"slowed {scale:.3g} times to fit the joints' limits, the job would take "
+                                       f"more than MAX_CYCLES ({MAX_CYCLES}) cycles; lower the feed or split the job")
             log.info("slowing the job down: time scale %.4f", scale)
             plan = plan_job(job, plan.strategy, time_scale=scale)
         try:
