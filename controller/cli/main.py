@@ -316,6 +316,7 @@ def _failure(exc: BaseException, args) -> tuple[int, str] | None:
     """The exit status and the one line for an expected failure; None for a bug."""
     from orthoglide.drivers.drive import DriveError
     from orthoglide.run.run import RunFailed, RunRefused
+    from orthoglide.servo.runlog import RunLogError
     from orthoglide.stream.setpoints import SetpointError
     import can
 
@@ -326,6 +327,8 @@ def _failure(exc: BaseException, args) -> tuple[int, str] | None:
         return EXIT_USAGE, f"{job}{exc}"
     if isinstance(exc, RunRefused):
         return EXIT_USAGE, f"{job}refused: {exc}"
+    if isinstance(exc, RunLogError):
+        return EXIT_FAULT, f"{job}{exc}; all drives stopped"
     if isinstance(exc, (RunFailed, DriveError)):
         where = f"; log in {args.log_dir}" if getattr(args, "log_dir", None) else ""
         return EXIT_FAULT, f"{job}{exc}; all drives stopped{where}"

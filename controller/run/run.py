@@ -16,6 +16,7 @@ are whatever answers on the channel: real ones, or `orthoglide sim-drives`.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import logging
 import signal
@@ -93,7 +94,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     log_dir = Path(log_dir)
     records = CycleRecords(_capacity(job, plan))
     with ExitStack() as stack:
-        runlog = RunLog(log_dir, records)
+        runlog = RunLog(log_dir, records, on_failure=stop)      # a log that cannot be written stops the job
         summary = {"job": job.file, "machine": machine.file, "bus": {"interface": interface, "channel": channel},
                    "outcome": Outcome.REFUSED.value, "reason": "the run did not start"}
         stack.callback(lambda: runlog.close(summary))
@@ -143,6 +144,8 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
             group.bring_down()                                    # 5
         except DriveError as exc:
             log.error("bring-down: %s", exc)
+        if runlog.failure is not None:                            # stopped by the log's failure: a fault
+            result = dataclasses.replace(result, outcome=Outcome.FAULT)
         summary.update(outcome=result.outcome.value, reason=result.reason, cycles=result.cycles,
                        stop_cycle=result.stop_cycle, path_start_cycle=stream.path_start,
                        stream_cycles=len(stream.position), time_scale=stream.time_scale,
