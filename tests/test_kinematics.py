@@ -104,6 +104,38 @@ def test_kappa_matches_numpy_condition_numbers(poses):
         assert float(kin.condition_number(jac)) == pytest.approx(np.linalg.cond(jac), rel=1e-10)
 
 
+def test_manipulability_matches_finite_differences_and_numpy(poses):
+    """w = sqrt(det(J J^T)) with J from central differences of forward kinematics, and of J itself."""
+    eps = 1e-6
+    for g, r_c, rho in poses:
+        assembly = kin.assembly_mode(g, r_c, rho)
+        numeric = np.column_stack([(kin.forward(g, rho + step, assembly) - kin.forward(g, rho - step, assembly))[0]
+                                   / (2 * eps) for step in np.eye(3) * eps])
+        w = kin.manipulability(g, r_c, rho)[0]
+        assert w == pytest.approx(np.sqrt(np.linalg.det(numeric @ numeric.T)), rel=1e-6)
+        jac = kin.jacobian(g, r_c, rho)[0]
+        assert w == pytest.approx(np.sqrt(np.linalg.det(jac @ jac.T)), rel=1e-10)
+        assert kin.manipulability(g, r_c, rho, with_table=False)[0] == pytest.approx(
+            abs(np.linalg.det(jac[:, 1:])), rel=1e-10)
+        e_a, e_b = kin.link_vectors(g, r_c, rho)
+        sa, sb, ta, tb = e_a[0] @ g.slider_a_axis, e_b[0] @ g.slider_b_axis, e_a[0] @ g.table_axis, e_b[0] @ g.table_axis
+        det = e_a[0, 0] * e_b[0, 1] - e_a[0, 1] * e_b[0, 0]
+        assert w == pytest.approx(np.sqrt(sa**2 * sb**2 + sa**2 * tb**2 + ta**2 * sb**2) / abs(det), rel=1e-10)
+
+
+def test_manipulability_grows_without_bound_towards_the_parallel_singularity():
+    """J = A_m^-1 B_m: as the links align, det A_m -> 0 and w ~ 1/|det A_m|."""
+    g = kin.Geometry(1.0, 1.0, np.zeros(2), kin.unit(0), np.zeros(2), kin.unit(90), np.array([-0.5, -1.0]), kin.unit(45))
+    # C = (c, c): e_a = (-sqrt(1 - c^2), c), e_b = (c, -sqrt(1 - c^2)), det A_m = 1 - 2 c^2 -> 0 at c = 1/sqrt(2)
+    c = np.array([0.3, 0.6, 0.7, 0.707])
+    r_c = np.stack([c, c], axis=1) - g.table_origin                # table at rho1 = 0
+    rho = kin.inverse(g, r_c, np.zeros(len(c)))
+    parallel, _ = kin.singularity_distances(g, r_c, rho)
+    w = kin.manipulability(g, r_c, rho)
+    assert np.all(np.diff(parallel) < 0) and np.all(np.diff(w) > 0)
+    assert parallel[-1] < 1e-2 and w[-1] > 1e2
+
+
 def test_least_norm_rate_matches_the_pseudo_inverse(poses):
     rng = np.random.default_rng(5)
     for g, r_c, rho in poses:

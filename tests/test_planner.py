@@ -38,7 +38,7 @@ def test_all_strategies_start_from_the_same_kappa_optimal_pose(job, plans):
     for rho in starts.values():
         np.testing.assert_allclose(rho, starts["optimal"], atol=1e-12)
     table = np.linspace(-1, 1, 200001)
-    k, _ = redundancy.admissible_kappa(job.machine, plans["optimal"].xy[:1], table)
+    k, _ = redundancy.admissible_cost(job.machine, plans["optimal"].xy[:1], table)
     assert plans["optimal"].kappa[0] <= k.min() + 1e-12
 
 
@@ -50,7 +50,7 @@ def test_optimal_matches_a_brute_force_search_per_point(job, plans):
     plan = plans["optimal"]
     picks = np.linspace(0, len(plan.t) - 1, 21).astype(int)
     table = np.linspace(job.machine.joints[0].min, job.machine.joints[0].max, 100001)
-    k, _ = redundancy.admissible_kappa(job.machine, plan.xy[picks][:, None, :], table[None, :])
+    k, _ = redundancy.admissible_cost(job.machine, plan.xy[picks][:, None, :], table[None, :])
     brute = k.min(axis=1)
     assert np.all(plan.kappa[picks] <= brute + 1e-12)
     assert np.all(plan.kappa[picks] >= brute - 1e-8)   # the grid's own resolution
@@ -64,7 +64,7 @@ def test_optimal_finds_the_global_minimum_where_kappa_has_several_local_minima(j
     rng = np.random.default_rng(1)
     xy = rng.uniform([-1.0, -1.0], [1.0, 1.5], (200, 2))
     table = np.linspace(-1, 1, 20001)
-    k, _ = redundancy.admissible_kappa(job.machine, xy[:, None, :], table[None, :])
+    k, _ = redundancy.admissible_cost(job.machine, xy[:, None, :], table[None, :])
     finite = np.where(np.isfinite(k), k, 1e300)
     minima = ((finite[:, 1:-1] < finite[:, :-2]) & (finite[:, 1:-1] < finite[:, 2:])).sum(axis=1)
     several = minima >= 2
@@ -72,7 +72,7 @@ def test_optimal_finds_the_global_minimum_where_kappa_has_several_local_minima(j
     best = redundancy.per_point_optimum(job.machine, xy)
     reachable = np.isfinite(k.min(axis=1))
     assert np.all(np.isnan(best[~reachable]))
-    got, _ = redundancy.admissible_kappa(job.machine, xy, np.nan_to_num(best))
+    got, _ = redundancy.admissible_cost(job.machine, xy, np.nan_to_num(best))
     assert np.all(got[reachable] <= k.min(axis=1)[reachable] + 1e-9)
     # and it is the global basin, not a local one: next to the brute-force argmin
     np.testing.assert_allclose(best[several], table[np.argmin(k, axis=1)][several], atol=2e-4)
@@ -90,7 +90,7 @@ def test_optimal_reports_points_whose_optimum_sits_on_a_joint_limit(job_files):
     assert "table min" in plan.limits_touched(job.machine)
     table = np.linspace(0.2, 1.0, 80001)
     picks = np.flatnonzero(on_min)[::200]
-    k, _ = redundancy.admissible_kappa(job.machine, plan.xy[picks][:, None, :], table[None, :])
+    k, _ = redundancy.admissible_cost(job.machine, plan.xy[picks][:, None, :], table[None, :])
     assert np.all(np.argmin(k, axis=1) == 0)     # brute force agrees: the optimum is the limit
 
 

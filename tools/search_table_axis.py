@@ -42,8 +42,8 @@ def main(argv: list[str] | None = None) -> int:
                 table = redundancy.per_point_optimum(candidate, circle)
                 if np.any(np.isnan(table)):
                     continue
-                k, _ = redundancy.admissible_kappa(candidate, circle, table)
-                fixed, _ = redundancy.admissible_kappa(candidate, circle, np.full(len(circle), table[0]),
+                k, _ = redundancy.admissible_cost(candidate, circle, table)
+                fixed, _ = redundancy.admissible_cost(candidate, circle, np.full(len(circle), table[0]),
                                                        with_table=False)
                 rows.append((k.max(), fixed.max(), direction, ox, oy))
     rows.sort()

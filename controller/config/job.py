@@ -1,8 +1,10 @@
 """Job files: which machine, which redundancy strategy, and the path on the work-piece.
 
 A job is read whole and checked before anything else happens; every mistake is a
-`ConfigError` naming the file, the line and the key. Paths are given in the table
-frame as segments (`line`, `arc`, `circle`) or as G-code (`gcode`), see the README.
+`ConfigError` naming the file, the line and the key. Paths are given as segments
+(`line`, `arc`, `circle`) or as G-code (`gcode`), in the part's coordinates, and
+`placement` puts the part on the table (the segments are placed here, before planning);
+`objective` says what the redundancy is resolved for. See the README.
 """
 
 from __future__ import annotations
@@ -15,10 +17,28 @@ from pathlib import Path as FilePath
 
 from orthoglide.config.yamlfile import ConfigError, Section, load_section
 from orthoglide.config.machine import Machine, load_machine
-from orthoglide.model.path import Arc, Line, Path, Segment
+from orthoglide.model.path import Arc, Line, Path, Placement, Segment
 from orthoglide.model.profile import PathLimits, feed_for_duration
 
 STRATEGIES = ("fixed", "least_norm", "optimal", "global")
+OBJECTIVES = ("kappa", "manipulability", "weighted")
+
+
+@dataclass(frozen=True)
+class Objective:
+    """What the optimising strategies minimise at each pose (see orthoglide.plan.objective).
+
+    `kappa`: the condition number; `manipulability`: 1/w, w = sqrt(det(J J^T));
+    `weighted`: kappa plus `limits` times the joints' closeness to their travel ends
+    plus `singularities` times the closeness to both kinds of singularity.
+    """
+
+    name: str = "kappa"
+    limits: float = 0.0
+    singularities: float = 0.0
+
+
+DEFAULT_WEIGHTS = {"limits": 0.1, "singularities": 0.1}
 
 
 @dataclass(frozen=True)
@@ -28,6 +48,8 @@ class Job:
     strategy: str
     path: Path
     initial_table_position: float | None
+    objective: Objective = Objective()
+    placement: Placement = Placement()      # already applied to `path`; kept to write the job back
 
     @property
     def path_limits(self) -> PathLimits:
@@ -51,16 +73,16 @@ def _direction(section: Section) -> float:
     return 1.0 if section.string("direction", "ccw", choices=("ccw", "cw")) == "ccw" else -1.0
 
 
-def _line(section: Section, start: tuple[float, float], limits: PathLimits) -> Line:
+def _line(section: Section, start: tuple[float, float], limits: PathLimits, scale: float) -> Line:
     end = section.vector("to", 2)
     if math.dist(start, end) < 1e-9:
         raise section.error("to", f"ends where it starts ({end[0]:g}, {end[1]:g}): a line needs a length")
-    segment = Line(start, end, _feed(section, math.dist(start, end), limits))
+    segment = Line(start, end, _feed(section, scale * math.dist(start, end), limits))
     section.done()
     return segment
 
 
-def _arc(section: Section, start: tuple[float, float], limits: PathLimits) -> Arc:
+def _arc(section: Section, start: tuple[float, float], limits: PathLimits, scale: float) -> Arc:
     centre = section.vector("centre", 2)
     radius = math.dist(start, centre)
     if radius < 1e-9:
@@ -80,12 +102,12 @@ def _arc(section: Section, start: tuple[float, float], limits: PathLimits) -> Ar
     else:
         sweep_deg = section.number("sweep_deg", above=0.0, max=3600.0, unit="degrees")
         sweep = direction * math.radians(sweep_deg)
-    segment = Arc(centre, radius, start_angle, sweep, _feed(section, radius * abs(sweep), limits))
+    segment = Arc(centre, radius, start_angle, sweep, _feed(section, scale * radius * abs(sweep), limits))
     section.done()
     return segment
 
 
-def _circle(section: Section, start: tuple[float, float] | None, limits: PathLimits) -> Arc:
+def _circle(section: Section, start: tuple[float, float] | None, limits: PathLimits, scale: float) -> Arc:
     centre = section.vector("centre", 2)
     diameter = section.number("diameter", above=0.0, unit="m")
     start_angle = math.radians(section.number("start_angle_deg", 0.0, min=-360.0, max=360.0))
@@ -96,7 +118,7 @@ def _circle(section: Section, start: tuple[float, float] | None, limits: PathLim
     if start is not None and math.dist(start, arc_start) > 1e-9:
         raise section.here_error(f"starts at ({arc_start[0]:.6g}, {arc_start[1]:.6g}) but the path "
                                  f"is at ({start[0]:.6g}, {start[1]:.6g}); add a line to it first")
-    segment = Arc(centre, radius, start_angle, sweep, _feed(section, radius * abs(sweep), limits))
+    segment = Arc(centre, radius, start_angle, sweep, _feed(section, scale * radius * abs(sweep), limits))
     section.done()
     return segment
 
@@ -104,7 +126,8 @@ def _circle(section: Section, start: tuple[float, float] | None, limits: PathLim
 _SEGMENT_READERS = {"line": _line, "arc": _arc, "circle": _circle}
 
 
-def _segments(root: Section, limits: PathLimits) -> tuple[Segment, ...]:
+def _segments(root: Section, limits: PathLimits, scale: float) -> tuple[Segment, ...]:
+    """The path as written, in the part's coordinates; a `duration` holds for the placed (scaled) segment."""
     start = root.vector("start", 2, None)
     if "gcode" in root:
         if "path" in root:
@@ -127,8 +150,31 @@ def _segments(root: Section, limits: PathLimits) -> tuple[Segment, ...]:
         here = segments[-1].end if segments else start
         if here is None and kind != "circle":
             raise root.error("start", f"is needed: path[{index}] is a {kind}, which starts where the path is")
-        segments.append(_SEGMENT_READERS[kind](body, here, limits))
+        segments.append(_SEGMENT_READERS[kind](body, here, limits, scale))
     return tuple(segments)
+
+
+def _placement(root: Section) -> Placement:
+    if "placement" not in root:
+        return Placement()
+    section = root.section("placement")
+    offset = section.vector("offset", 2, (0.0, 0.0))
+    rotate = section.number("rotate_deg", 0.0, min=-360.0, max=360.0, unit="degrees")
+    scale = section.number("scale", 1.0, above=0.0, max=1000.0)
+    section.done()
+    return Placement(offset, rotate, scale)
+
+
+def _objective(root: Section) -> Objective:
+    name = root.string("objective", "kappa", choices=OBJECTIVES)
+    if "objective_weights" not in root:
+        return Objective(name, **(DEFAULT_WEIGHTS if name == "weighted" else {}))
+    if name != "weighted":
+        raise root.error("objective_weights", f"only applies to objective: weighted, not {name}")
+    section = root.section("objective_weights")
+    weights = {key: section.number(key, default, min=0.0, max=1e6) for key, default in DEFAULT_WEIGHTS.items()}
+    section.done()
+    return Objective(name, **weights)
 
 
 def load_job(path: str | FilePath) -> Job:
@@ -149,7 +195,9 @@ def load_job(path: str | FilePath) -> Job:
         if not table.min <= initial <= table.max:
             raise root.error("initial_table_position",
                              f"must be within the table's travel {table.min:g}..{table.max:g} m, got {initial:g}")
+    objective = _objective(root)
+    placement = _placement(root)
     limits = PathLimits(machine.motion.max_path_acceleration, machine.motion.max_path_jerk)
-    segments = _segments(root, limits)
+    segments = _segments(root, limits, placement.scale)
     root.done()
-    return Job(str(path), machine, strategy, Path(segments), initial)
+    return Job(str(path), machine, strategy, placement.path(Path(segments)), initial, objective, placement)

@@ -175,15 +175,39 @@ def conditioning(geometry: Geometry, r_c: np.ndarray, rho: np.ndarray, *,
     See `singularity_distances` for the two closeness measures.
     """
     e_a, e_b = link_vectors(geometry, r_c, rho)
+    p, q, r = _scaled_gram(geometry, e_a, e_b, with_table)
+    parallel = np.abs(e_a[..., 0] * e_b[..., 1] - e_a[..., 1] * e_b[..., 0])
+    serial = np.minimum(np.abs(e_a @ geometry.slider_a_axis), np.abs(e_b @ geometry.slider_b_axis))
+    return _kappa_of_rows(p, q, r), parallel, serial
+
+
+def _scaled_gram(geometry: Geometry, e_a: np.ndarray, e_b: np.ndarray,
+                 with_table: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(p, q, r): the Gram matrix [[p, q], [q, r]] = M M^T of M = det(A_m) J (or of its sliders' part)."""
     m00, m01, m02, m10, m11, m12 = _scaled_jacobian_rows(geometry, e_a, e_b)
     p = m01 * m01 + m02 * m02
     r = m11 * m11 + m12 * m12
     q = m01 * m11 + m02 * m12
     if with_table:
         p, r, q = p + m00 * m00, r + m10 * m10, q + m00 * m10
-    parallel = np.abs(e_a[..., 0] * e_b[..., 1] - e_a[..., 1] * e_b[..., 0])
-    serial = np.minimum(np.abs(e_a @ geometry.slider_a_axis), np.abs(e_b @ geometry.slider_b_axis))
-    return _kappa_of_rows(p, q, r), parallel, serial
+    return p, q, r
+
+
+def manipulability(geometry: Geometry, r_c: np.ndarray, rho: np.ndarray, *, with_table: bool = True) -> np.ndarray:
+    """Yoshikawa's w = sqrt(det(J J^T)) (of the sliders-only 2x2 part when the table is held still).
+
+    Unlike kappa, w is not scale invariant: with M = det(A_m) J, M M^T = det(A_m)^2 J J^T,
+    so det(J J^T) = det(M M^T) / det(A_m)^4 and w = sqrt(p r - q^2) / det(A_m)^2.
+    In closed form, w = sqrt(sa^2 sb^2 + sa^2 tb^2 + ta^2 sb^2) / |det A_m| with sa = e_a.u_a,
+    sb = e_b.u_b, ta = e_a.u_t, tb = e_b.u_t (sliders only: |sa sb / det A_m|).
+    It vanishes at a serial singularity and grows without bound towards a parallel one:
+    J maps joint rates to tool velocity, and there the tool moves with the joints still.
+    """
+    e_a, e_b = link_vectors(geometry, r_c, rho)
+    p, q, r = _scaled_gram(geometry, e_a, e_b, with_table)
+    det = e_a[..., 0] * e_b[..., 1] - e_a[..., 1] * e_b[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(np.maximum(p * r - q * q, 0.0)) / (det * det)
 
 
 def kappa(geometry: Geometry, r_c: np.ndarray, rho: np.ndarray, *, with_table: bool = True) -> np.ndarray:

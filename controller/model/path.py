@@ -116,3 +116,42 @@ class Path:
             if abs(turn) > tolerance_rad:
                 result.append(i)
         return result
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where a part lies on the table: a point p of the part is at offset + R(rotate_deg) (scale p).
+
+    Rotation and scale are about the part's own origin (the origin of its program or of
+    its `path:` coordinates); feeds are cutting speeds and do not scale.
+    """
+
+    offset: tuple[float, float] = (0.0, 0.0)
+    rotate_deg: float = 0.0
+    scale: float = 1.0
+
+    @property
+    def matrix(self) -> np.ndarray:
+        c, s = math.cos(math.radians(self.rotate_deg)), math.sin(math.radians(self.rotate_deg))
+        return self.scale * np.array([[c, -s], [s, c]])
+
+    def point(self, p) -> np.ndarray:
+        """The table-frame position of part points p (..., 2)."""
+        return np.asarray(self.offset) + np.asarray(p, dtype=float) @ self.matrix.T
+
+    def then(self, after: "Placement") -> "Placement":
+        """This placement followed by `after`: p -> after.point(self.point(p))."""
+        offset = after.point(self.offset)
+        return Placement((float(offset[0]), float(offset[1])), self.rotate_deg + after.rotate_deg,
+                         self.scale * after.scale)
+
+    def segment(self, segment: Segment) -> Segment:
+        if isinstance(segment, Line):
+            start, end = self.point(segment.start), self.point(segment.end)
+            return Line((float(start[0]), float(start[1])), (float(end[0]), float(end[1])), segment.feed)
+        centre = self.point(segment.centre)
+        return Arc((float(centre[0]), float(centre[1])), segment.radius * self.scale,
+                   segment.start_angle + math.radians(self.rotate_deg), segment.sweep, segment.feed)
+
+    def path(self, path: Path) -> Path:
+        return Path(tuple(self.segment(s) for s in path.segments))

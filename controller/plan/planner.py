@@ -10,7 +10,7 @@ refused with the path point and time that fail.
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path as FilePath
 
 import numpy as np
@@ -23,6 +23,7 @@ from orthoglide.plan.timelaw import build_time_law
 
 CSV_HEADER = ("t", "x", "y", "rho1", "rho2", "rho3", "kappa")
 LIMIT_TOLERANCE = 1e-6      # m: a joint this close to a limit is "on" it
+GLOBAL_MARGIN_GUARDS = (1.0, 1.25, 1.5, 2.0)
 
 
 class PlanError(Exception):
@@ -41,6 +42,8 @@ class Plan:
     assembly: int           # sign of det A_m along the plan (for forward kinematics)
     on_limit: np.ndarray    # (N,) bool: a joint sits on a limit
     notes: tuple[str, ...] = field(default=())   # what the strategy had to give up, if anything
+    manipulability: np.ndarray | None = None      # (N,) w = sqrt(det(J J^T)) (sliders' part for `fixed`)
+    objective: str = "kappa"                      # what `optimal` and `global` minimised
 
     @property
     def worst(self) -> int:
@@ -80,30 +83,31 @@ def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None
     if strategy == "fixed":
         rho1 = np.full(len(t), start)
     elif strategy == "optimal":
-        rho1 = redundancy.per_point_optimum(machine, xy)
+        rho1 = redundancy.per_point_optimum(machine, xy, job.objective)
     elif strategy == "least_norm":
         rho1 = redundancy.least_norm(machine, path.point, path.tangent, s, start)
     elif strategy == "global":
         rho1 = _global(job, law, t, start, notes)
     else:
         raise PlanError(f"unknown strategy '{strategy}'")
-    if strategy == "optimal" and job.initial_table_position is not None:
+    if strategy == "optimal":                  # the same start as the others, to the last bit
         rho1[0] = start
     rho = kin.inverse(machine.geometry, xy, rho1)
     _check_poses(machine, t, xy, rho, strategy)
     k = kin.kappa(machine.geometry, xy, rho, with_table=strategy != "fixed")
+    w = kin.manipulability(machine.geometry, xy, rho, with_table=strategy != "fixed")
     assembly = kin.assembly_mode(machine.geometry, xy, rho)
     if np.any(assembly != assembly[0]):
         i = int(np.argmax(assembly != assembly[0]))
         raise PlanError(f"path point {i} (t = {t[i]:.4f} s) crosses a parallel singularity")
     on_limit = np.any((rho <= machine.lower + LIMIT_TOLERANCE) | (rho >= machine.upper - LIMIT_TOLERANCE), axis=1)
-    return Plan(strategy, t, xy, rho, k, int(assembly[0]), on_limit, tuple(notes))
+    return Plan(strategy, t, xy, rho, k, int(assembly[0]), on_limit, tuple(notes), w, job.objective.name)
 
 
 def _start_table_position(job: Job, first_xy: np.ndarray) -> float:
     if job.initial_table_position is not None:
         return job.initial_table_position
-    start = redundancy.per_point_optimum(job.machine, first_xy)[0]
+    start = redundancy.per_point_optimum(job.machine, first_xy, job.objective)[0]
     if not np.isfinite(start):
         raise PlanError(f"path point 0 (t = 0.0000 s) at ({first_xy[0, 0]:.6g}, {first_xy[0, 1]:.6g}) m "
                         "cannot be reached with any table position within the joint limits")
@@ -116,11 +120,27 @@ def _global(job: Job, law, t: np.ndarray, start: float, notes: list[str]) -> np.
     def xy_at(times: np.ndarray) -> np.ndarray:
         return path.point(law.sample(times)[0])
 
-    try:
-        spline = redundancy.global_schedule(machine, xy_at, law.duration, start)
-    except ValueError as exc:
-        raise PlanError(str(exc)) from None
-    return spline(t)
+    # The schedule is optimised at its knots only; an objective whose optimum hugs the
+    # singularity margin (1/w) can dip below it between knots. Then plan again with the
+    # margin widened at the knots (and at the start, unless the job fixes it), which is
+    # what the poses are checked against after all.
+    margin = machine.motion.singularity_margin
+    for guard in GLOBAL_MARGIN_GUARDS:
+        knots_machine = replace(machine, motion=replace(machine.motion, singularity_margin=margin * guard))
+        if guard > 1 and job.initial_table_position is None:
+            start = float(redundancy.per_point_optimum(knots_machine, xy_at(t[:1]), job.objective)[0])
+        try:
+            spline = redundancy.global_schedule(knots_machine, xy_at, law.duration, start, job.objective)
+        except ValueError as exc:
+            raise PlanError(str(exc)) from None
+        rho1 = spline(t)
+        xy = xy_at(t)
+        parallel, serial = kin.singularity_distances(machine.geometry, xy, kin.inverse(machine.geometry, xy, rho1))
+        if np.all(np.minimum(parallel, serial) >= margin):
+            if guard > 1:
+                notes.append(f"global: singularity margin widened {guard:g}x at the knots to keep it between them")
+            break
+    return rho1
 
 
 def _check_poses(machine: Machine, t: np.ndarray, xy: np.ndarray, rho: np.ndarray, strategy: str) -> None:

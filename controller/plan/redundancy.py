@@ -8,8 +8,9 @@ gradient projection and a search over rho1 explore the same set, and a global se
 over rho1 finds the minimum that a local gradient descent may miss.
 
 Strategies: `fixed` (table held), `least_norm` (rho' = J^+ r_c'), `optimal` (per-point
-global minimum of kappa) and `global` (the whole rho1(t) under the table's velocity and
-acceleration limits, minimising the worst and then the mean kappa).
+global minimum of the objective's cost, kappa by default, see `objective`) and `global`
+(the whole rho1(t) under the table's velocity and acceleration limits, minimising the
+worst and then the mean cost).
 """
 
 from __future__ import annotations
@@ -19,48 +20,69 @@ from dataclasses import dataclass
 import numpy as np
 
 from orthoglide.model import kinematics as kin
+from orthoglide.config.job import Objective
 from orthoglide.config.machine import Machine
+from orthoglide.plan.objective import KAPPA, cost
 
 GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+EDGE_BISECTIONS = 30        # a grid cell of 32 mm halved 30 times: 3e-11 m
 
 
-def admissible_kappa(machine: Machine, xy: np.ndarray, rho1: np.ndarray, *, with_table: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """kappa and joints for table positions rho1 (broadcast against xy[..., 0]); inf where not admissible.
+def admissible_cost(machine: Machine, xy: np.ndarray, rho1: np.ndarray, objective: Objective = KAPPA, *,
+                    with_table: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The objective's cost and the joints for table positions rho1 (broadcast against xy[..., 0]).
 
-    Admissible: C reachable, every joint within its travel, and the pose at least
-    `singularity_margin` away from both kinds of singularity.
+    +inf where not admissible: C out of reach, a joint outside its travel, or the pose
+    closer than `singularity_margin` to either kind of singularity.
     """
-    geometry = machine.geometry
-    rho = kin.inverse(geometry, xy, rho1)
-    inside = np.all((rho >= machine.lower) & (rho <= machine.upper), axis=-1)
-    k, parallel, serial = kin.conditioning(geometry, xy, rho, with_table=with_table)
-    margin = machine.motion.singularity_margin
-    ok = inside & (parallel >= margin) & (serial >= margin)
-    return np.where(ok & np.isfinite(k), k, np.inf), rho
+    rho = kin.inverse(machine.geometry, xy, rho1)
+    return cost(objective, machine, xy, rho, with_table=with_table), rho
 
 
-def per_point_optimum(machine: Machine, xy: np.ndarray, grid_points: int = 64,
+def per_point_optimum(machine: Machine, xy: np.ndarray, objective: Objective = KAPPA, grid_points: int = 64,
                       iterations: int = 40) -> np.ndarray:
-    """The table position of least kappa for each path point (N,), NaN where none is admissible.
+    """The table position of least cost for each path point (N,), NaN where none is admissible.
 
-    A grid over the table's whole travel brackets the global minimum for every point
-    at once; golden-section search then refines each bracket to ~1e-10 m.
+    A grid over the table's whole travel (its ends a hair inside, where the weighted
+    cost is finite) finds every basin of the cost at once: golden-section search then
+    refines each of the grid's local minima to ~1e-10 m, all points and basins together.
+    A minimum may also sit on an edge of the admissible set (a singularity margin, a
+    slider's end: where 1/w and the weighted cost often have theirs): wherever
+    admissibility changes between neighbouring grid points, bisection finds the edge and
+    its cost competes too. What stays assumed is that no basin and no admissible piece
+    holds no grid point (the grid step is 1/63 of the travel).
     """
     table = machine.joints[0]
     grid = np.linspace(table.min, table.max, grid_points)
-    k, _ = admissible_kappa(machine, xy[:, None, :], grid[None, :])
-    best = np.argmin(k, axis=1)
-    none = ~np.isfinite(k[np.arange(len(xy)), best])
+    grid[[0, -1]] += np.array([1.0, -1.0]) * 1e-9 * (table.max - table.min)
+    k, _ = admissible_cost(machine, xy[:, None, :], grid[None, :], objective)
+    best_x = np.full(len(xy), np.nan)
+    best_k = np.full(len(xy), np.inf)
+    for end in (table.min, table.max):                       # the travel's very ends compete as they are
+        _keep_best(np.arange(len(xy)), np.full(len(xy), end),
+                   admissible_cost(machine, xy, np.full(len(xy), end), objective)[0], best_x, best_k)
+    padded = np.pad(k, ((0, 0), (1, 1)), constant_values=np.inf)
+    point, cell = np.nonzero(np.isfinite(k) & (k <= padded[:, :-2]) & (k <= padded[:, 2:]))
+    _keep_best(point, grid[cell], k[point, cell], best_x, best_k)
     step = grid[1] - grid[0]
-    low = np.maximum(grid[best] - step, table.min)
-    high = np.minimum(grid[best] + step, table.max)
-    best_x = grid[best].copy()
-    best_k = k[np.arange(len(xy)), best]
+    x, value = _golden(lambda x: admissible_cost(machine, xy[point], x, objective)[0],
+                       np.maximum(grid[cell] - step, table.min), np.minimum(grid[cell] + step, table.max), iterations)
+    _keep_best(point, x, value, best_x, best_k)
+    point, cell = np.nonzero(np.isfinite(k[:, 1:]) != np.isfinite(k[:, :-1]))
+    x, value = _edges(lambda x: admissible_cost(machine, xy[point], x, objective)[0], grid, np.isfinite(k[point, cell]),
+                      cell, EDGE_BISECTIONS)
+    _keep_best(point, x, value, best_x, best_k)
+    return best_x
+
+
+def _golden(f, low: np.ndarray, high: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Golden-section search of each bracket [low, high] at once; the best point seen in each."""
+    best_x, best_f = low.copy(), np.full(len(low), np.inf)
 
     def evaluate(x: np.ndarray) -> np.ndarray:
-        value, _ = admissible_kappa(machine, xy, x)
-        better = value < best_k
-        best_x[better], best_k[better] = x[better], value[better]
+        value = f(x)
+        better = value < best_f
+        best_x[better], best_f[better] = x[better], value[better]
         return value
 
     x1 = high - GOLDEN * (high - low)
@@ -74,8 +96,30 @@ def per_point_optimum(machine: Machine, xy: np.ndarray, grid_points: int = 64,
         f_new = evaluate(x_new)
         x1, x2, f1, f2 = (np.where(left, x_new, x2), np.where(left, x1, x_new),
                           np.where(left, f_new, f2), np.where(left, f1, f_new))
-    best_x[none] = np.nan
-    return best_x
+    return best_x, best_f
+
+
+def _edges(f, grid: np.ndarray, left_admissible: np.ndarray, cell: np.ndarray,
+           iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bisect each change of admissibility between grid[cell] and grid[cell + 1]; its admissible end."""
+    inside = np.where(left_admissible, grid[cell], grid[cell + 1])
+    outside = np.where(left_admissible, grid[cell + 1], grid[cell])
+    for _ in range(iterations):
+        middle = 0.5 * (inside + outside)
+        ok = np.isfinite(f(middle))
+        inside, outside = np.where(ok, middle, inside), np.where(ok, outside, middle)
+    return inside, f(inside)
+
+
+def _keep_best(point: np.ndarray, x: np.ndarray, value: np.ndarray, best_x: np.ndarray, best_k: np.ndarray) -> None:
+    """best_x[p], best_k[p] = the candidate (x, value) of least value among those of point p, if better."""
+    if len(point) == 0:
+        return
+    order = np.lexsort((value, point))                       # per point, its best candidate first
+    first = order[np.r_[True, point[order][1:] != point[order][:-1]]]
+    better = value[first] < best_k[point[first]]
+    best_x[point[first][better]] = x[first][better]
+    best_k[point[first][better]] = value[first][better]
 
 
 def least_norm(machine: Machine, path_point, path_tangent, s: np.ndarray, rho1_start: float,
@@ -149,7 +193,7 @@ class BSpline:
         return b0 * c[k] + b1 * c[k + 1] + b2 * c[k + 2] + b3 * c[k + 3]
 
 
-def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
+def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float, objective: Objective = KAPPA,
                     grid_cells: int = 400, acceleration_bins: int = 8) -> BSpline:
     """Dynamic programming over the B-spline's control points on a grid of table positions.
 
@@ -179,7 +223,8 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     xy = xy_at(times)                                               # (knots+1, 2)
     # knot costs: kappa at knot k of value grid[i] + e*grid_step/6, shape (knots+1, n, 2a+1)
     values = grid[None, :, None] + e_values[None, None, :] * grid_step / 6
-    cost, _ = admissible_kappa(machine, xy[:, None, None, :], np.broadcast_to(values, (knots + 1, n, 2 * a + 1)))
+    knot_cost, _ = admissible_cost(machine, xy[:, None, None, :], np.broadcast_to(values, (knots + 1, n, 2 * a + 1)),
+                                   objective)
 
     # the gathers of every transition "d_k = d_{k+1} - e" are the same at every knot:
     # flat indices into the (n, 2w+1) state table, rows of the cost table, and +inf
@@ -196,7 +241,7 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
 
     def solve(combine, allowed: float):
         """Forward DP; returns the best total and the chosen control-point indices."""
-        c = np.where(cost <= allowed, cost, np.inf)
+        c = np.where(knot_cost <= allowed, knot_cost, np.inf)
         total = np.full((n, width), np.inf)
         total[start, w] = c[0, start, a]                # c_0 = c_1 = start: d_1 = 0
         back = []

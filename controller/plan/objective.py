@@ -1,0 +1,59 @@
+"""What the optimising strategies minimise at each pose: the job's `objective` as a cost.
+
+Every cost is >= 1 or so, smaller is better, and +inf where the pose is not admissible
+(out of reach, outside the travel, or closer than `singularity_margin` to a singularity),
+so that the per-point search and the dynamic programming of `global` take any of them:
+
+* `kappa`: the condition number of J.
+* `manipulability`: 1 / w with w = sqrt(det(J J^T)) (Yoshikawa's index). With J mapping
+  joint rates to tool velocity, w grows towards the parallel singularity, so its optimum
+  usually sits on the singularity margin: see the README.
+* `weighted`: kappa + limits * L + singularities * S, where
+  L = mean over the joints of range^2 / (4 (rho - min)(max - rho)) - 1 (0 at mid-travel,
+  +inf at a limit: the joint-limit index of Zghal et al.) and
+  S = (1/parallel + 1/serial) / 2 - 1 (0 for perpendicular links along their sliders).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from orthoglide.config.job import Objective
+from orthoglide.config.machine import Machine
+from orthoglide.model import kinematics as kin
+
+KAPPA = Objective("kappa")
+
+
+def cost(objective: Objective, machine: Machine, xy: np.ndarray, rho: np.ndarray,
+         *, with_table: bool = True) -> np.ndarray:
+    """The objective's cost of poses (xy, rho) (..., 2), (..., 3); +inf where not admissible."""
+    geometry = machine.geometry
+    inside = np.all((rho >= machine.lower) & (rho <= machine.upper), axis=-1)
+    k, parallel, serial = kin.conditioning(geometry, xy, rho, with_table=with_table)
+    margin = machine.motion.singularity_margin
+    ok = inside & (parallel >= margin) & (serial >= margin) & np.isfinite(k)
+    if objective.name == "kappa":
+        value = k
+    elif objective.name == "manipulability":
+        with np.errstate(divide="ignore"):
+            value = 1.0 / kin.manipulability(geometry, xy, rho, with_table=with_table)
+    elif objective.name == "weighted":
+        value = k + objective.limits * limit_closeness(machine, rho) \
+            + objective.singularities * ((1.0 / parallel + 1.0 / serial) / 2 - 1.0)
+    else:
+        raise ValueError(f"unknown objective '{objective.name}'")
+    return np.where(ok, value, np.inf)
+
+
+def limit_closeness(machine: Machine, rho: np.ndarray) -> np.ndarray:
+    """mean_j range_j^2 / (4 (rho_j - min_j)(max_j - rho_j)) - 1: 0 at mid-travel, +inf at a limit."""
+    span = machine.upper - machine.lower
+    with np.errstate(divide="ignore", invalid="ignore"):
+        each = span * span / (4.0 * (rho - machine.lower) * (machine.upper - rho))
+    return np.where(np.all(np.isfinite(each) & (each > 0), axis=-1), np.mean(each, axis=-1) - 1.0, np.inf)
+
+
+def value_name(objective: Objective) -> str:
+    """What `cost` measures, for reports."""
+    return {"kappa": "kappa", "manipulability": "1/w", "weighted": "weighted cost"}[objective.name]
