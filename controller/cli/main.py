@@ -214,6 +214,40 @@ def cmd_sim_drives(args) -> int:
     return serve(args.bus, args.channel, nodes, positions=[positions[known[n]] for n in nodes])
 
 
+def cmd_workspace(args) -> int:
+    import time
+
+    from orthoglide.config.machine import load_machine
+    from orthoglide.plan.workspace import workspace_map
+
+    machine = load_machine(args.machine)
+    job = load_job(args.job)
+    if not 0.0001 <= args.step <= 0.1:
+        raise UserError(f"--step: give the lattice step in metres between 0.0001 and 0.1, got {args.step:g}")
+    began = time.perf_counter()
+    wmap = workspace_map(machine, args.step)
+    took = time.perf_counter() - began
+    print(f"{args.machine}: {wmap.kappa_best.size} points on a {args.step * 1e3:g} mm lattice along the table's axis, "
+          f"{took:.2f} s")
+    print(f"table at home ({machine.home[0] if machine.home is not None else 'mid-travel'}): "
+          f"{wmap.area(wmap.kappa_home):.3f} m^2, kappa min {np.min(wmap.kappa_home):.4f}")
+    print(f"table moving: {wmap.area(wmap.kappa_best):.3f} m^2, best kappa min {np.min(wmap.kappa_best):.4f}, "
+          f"best w max {np.max(wmap.w_best):.4f}")
+    xy = job.path.point(np.linspace(0.0, job.path.length, 2000))
+    inside = wmap.reachable(xy)
+    print(f"{args.job}: {100 * inside.mean():.1f} % of its path in the moving table's reach")
+    try:
+        from orthoglide.report.maps import draw_workspace
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        figure = draw_workspace(wmap, out / "workspace.png", {Path(args.job).name: xy},
+                                title=f"workspace of {Path(args.machine).name} in the table frame")
+    except ImportError:
+        raise UserError("workspace draws its map with matplotlib: pip install 'orthoglide[plot]'") from None
+    print(f"wrote {figure}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="orthoglide", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log what the controller does")
@@ -264,6 +298,13 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("job")
     compare.add_argument("--out", required=True, help="directory for the figures and summary.csv")
     compare.set_defaults(run=cmd_compare)
+
+    workspace = commands.add_parser("workspace", help="map the reach and the best kappa and w in the table frame")
+    workspace.add_argument("--machine", default=str(shipped(DEFAULT_MACHINE)), help="machine file")
+    workspace.add_argument("--job", default=str(shipped("jobs/paper-circle.yaml")), help="job whose path is drawn")
+    workspace.add_argument("--step", type=float, default=0.001, help="lattice step in metres (default 0.001)")
+    workspace.add_argument("--out", required=True, help="directory for workspace.png")
+    workspace.set_defaults(run=cmd_workspace)
     return parser
 
 

@@ -174,11 +174,19 @@ def conditioning(geometry: Geometry, r_c: np.ndarray, rho: np.ndarray, *,
     no division and stays finite up to the parallel singularity.
     See `singularity_distances` for the two closeness measures.
     """
+    k, _, parallel, serial = pose_indices(geometry, r_c, rho, with_table=with_table, manipulability=False)
+    return k, parallel, serial
+
+
+def pose_indices(geometry: Geometry, r_c: np.ndarray, rho: np.ndarray, *, with_table: bool = True,
+                 manipulability: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
+    """(kappa, w, parallel, serial) from one evaluation of the links (w is None unless asked for)."""
     e_a, e_b = link_vectors(geometry, r_c, rho)
     p, q, r = _scaled_gram(geometry, e_a, e_b, with_table)
-    parallel = np.abs(e_a[..., 0] * e_b[..., 1] - e_a[..., 1] * e_b[..., 0])
+    det = e_a[..., 0] * e_b[..., 1] - e_a[..., 1] * e_b[..., 0]
     serial = np.minimum(np.abs(e_a @ geometry.slider_a_axis), np.abs(e_b @ geometry.slider_b_axis))
-    return _kappa_of_rows(p, q, r), parallel, serial
+    w = _manipulability_of(p, q, r, det) if manipulability else None
+    return _kappa_of_rows(p, q, r), w, np.abs(det), serial
 
 
 def _scaled_gram(geometry: Geometry, e_a: np.ndarray, e_b: np.ndarray,
@@ -203,9 +211,10 @@ def manipulability(geometry: Geometry, r_c: np.ndarray, rho: np.ndarray, *, with
     It vanishes at a serial singularity and grows without bound towards a parallel one:
     J maps joint rates to tool velocity, and there the tool moves with the joints still.
     """
-    e_a, e_b = link_vectors(geometry, r_c, rho)
-    p, q, r = _scaled_gram(geometry, e_a, e_b, with_table)
-    det = e_a[..., 0] * e_b[..., 1] - e_a[..., 1] * e_b[..., 0]
+    return pose_indices(geometry, r_c, rho, with_table=with_table)[1]
+
+
+def _manipulability_of(p: np.ndarray, q: np.ndarray, r: np.ndarray, det: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.sqrt(np.maximum(p * r - q * q, 0.0)) / (det * det)
 

@@ -28,22 +28,27 @@ KAPPA = Objective("kappa")
 def cost(objective: Objective, machine: Machine, xy: np.ndarray, rho: np.ndarray,
          *, with_table: bool = True) -> np.ndarray:
     """The objective's cost of poses (xy, rho) (..., 2), (..., 3); +inf where not admissible."""
-    geometry = machine.geometry
-    inside = np.all((rho >= machine.lower) & (rho <= machine.upper), axis=-1)
-    k, parallel, serial = kin.conditioning(geometry, xy, rho, with_table=with_table)
-    margin = machine.motion.singularity_margin
-    ok = inside & (parallel >= margin) & (serial >= margin) & np.isfinite(k)
+    k, w, parallel, serial = kin.pose_indices(machine.geometry, xy, rho, with_table=with_table,
+                                              manipulability=objective.name == "manipulability")
+    ok = admissible(machine, rho, parallel, serial) & np.isfinite(k)
     if objective.name == "kappa":
         value = k
     elif objective.name == "manipulability":
         with np.errstate(divide="ignore"):
-            value = 1.0 / kin.manipulability(geometry, xy, rho, with_table=with_table)
+            value = 1.0 / w
     elif objective.name == "weighted":
         value = k + objective.limits * limit_closeness(machine, rho) \
             + objective.singularities * ((1.0 / parallel + 1.0 / serial) / 2 - 1.0)
     else:
         raise ValueError(f"unknown objective '{objective.name}'")
     return np.where(ok, value, np.inf)
+
+
+def admissible(machine: Machine, rho: np.ndarray, parallel: np.ndarray, serial: np.ndarray) -> np.ndarray:
+    """Every joint within its travel (NaN, out of reach, is not) and both singularity measures above the margin."""
+    margin = machine.motion.singularity_margin
+    inside = np.all((rho >= machine.lower) & (rho <= machine.upper), axis=-1)
+    return inside & (parallel >= margin) & (serial >= margin)
 
 
 def limit_closeness(machine: Machine, rho: np.ndarray) -> np.ndarray:
