@@ -248,6 +248,72 @@ def cmd_workspace(args) -> int:
     return 0
 
 
+def _worst(job, strategy=None):
+    """(worst kappa, None) of the job's plan, or (None, why it cannot be planned)."""
+    try:
+        plan = plan_job(job, strategy)
+    except PlanError as exc:
+        return None, str(exc)
+    return float(plan.kappa.max()), None
+
+
+def cmd_place(args) -> int:
+    import yaml
+
+    from orthoglide.config.job import STRATEGIES
+    from orthoglide.plan.placement import placed_job, samples, search
+    from orthoglide.plan.workspace import workspace_map
+
+    job = load_job(args.job)
+    before, why = _worst(job)
+    candidates = search(job, workspace_map(job.machine, 0.005), rotate=args.rotate)
+    chosen, refused = None, []
+    for candidate in candidates:                       # best first: every strategy must stay within limits
+        placed = placed_job(job, candidate)
+        failing = [s for s in STRATEGIES if _worst(placed, s)[0] is None]
+        if not failing:
+            chosen = placed
+            break
+        refused.append(", ".join(failing))
+    if chosen is None:
+        raise UserError(f"{args.job}: no placement found that every strategy can plan"
+                        + (f" (best ones fail with {'; '.join(refused)})" if refused else " (nothing reaches the path)"))
+    after, _ = _worst(chosen)
+    p = chosen.placement
+    print(f"{args.job}: {job.strategy}, objective {job.objective.name}")
+    print(f"  as written: " + (f"worst kappa {before:.4f}" if before is not None else f"cannot be planned: {why}"))
+    print(f"  placed:     worst kappa {after:.4f}  placement offset [{p.offset[0]:.4f}, {p.offset[1]:.4f}] m, "
+          f"rotate_deg {p.rotate_deg:.3f}, scale {p.scale:g}")
+    with open(args.job) as f:
+        data = yaml.safe_load(f)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    def moved(name: str) -> str:                       # relative names stay valid from the new file
+        return name if os.path.isabs(name) else os.path.relpath(Path(args.job).resolve().parent / name,
+                                                                out.resolve().parent)
+
+    data["machine"] = moved(data["machine"])
+    if isinstance(data.get("gcode"), dict) and "file" in data["gcode"]:
+        data["gcode"]["file"] = moved(data["gcode"]["file"])
+    data["placement"] = {"offset": [round(p.offset[0], 6), round(p.offset[1], 6)],
+                         "rotate_deg": round(p.rotate_deg, 4), "scale": p.scale}
+    out.write_text(f"# {args.job} placed by 'orthoglide place': worst kappa "
+                   f"{'%.4f' % before if before is not None else 'unplannable'} -> {after:.4f}\n"
+                   + yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+    print(f"wrote {out}")
+    try:
+        from orthoglide.report.maps import draw_workspace
+        figure = draw_workspace(workspace_map(job.machine, 0.002), out.with_suffix(".png"),
+                                {"as written": samples(job.path, 2000), "placed": samples(chosen.path, 2000)},
+                                title=f"{Path(args.job).name}: worst kappa "
+                                      f"{'%.4f' % before if before is not None else 'unplannable'} -> {after:.4f}")
+        print(f"wrote {figure}")
+    except ImportError:
+        print("note: no figure: matplotlib is missing (pip install 'orthoglide[plot]')")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="orthoglide", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log what the controller does")
@@ -305,6 +371,12 @@ def build_parser() -> argparse.ArgumentParser:
     workspace.add_argument("--step", type=float, default=0.001, help="lattice step in metres (default 0.001)")
     workspace.add_argument("--out", required=True, help="directory for workspace.png")
     workspace.set_defaults(run=cmd_workspace)
+
+    place = commands.add_parser("place", help="find where on the table the job's path is best conditioned")
+    place.add_argument("job")
+    place.add_argument("--rotate", action="store_true", help="search the part's rotation too")
+    place.add_argument("--out", required=True, help="the job with its placement, as YAML (and a .png beside it)")
+    place.set_defaults(run=cmd_place)
     return parser
 
 
