@@ -173,9 +173,9 @@ def test_compare_writes_the_summary_and_the_figures(tmp_path, capsys):
     from orthoglide.cli.main import main
     assert main(["compare", str(PAPER_JOB), "--out", str(tmp_path)]) == 0
     rows = (tmp_path / "summary.csv").read_text().splitlines()
-    assert rows[0] == "strategy,max,mean,p95,feasible"
+    assert rows[0] == "strategy,max,mean,p95,min_w,feasible"
     assert [r.split(",")[0] for r in rows[1:]] == list(STRATEGIES)
     fixed = dict(zip(rows[0].split(","), rows[1].split(",")))
     assert float(fixed["max"]) > 50 and fixed["feasible"] == "True"
-    for name in ("paths.png", "joints.png", "kappa.png", "kappa_per_strategy.png"):
+    for name in ("paths.png", "joints.png", "kappa.png", "kappa_per_strategy.png", "poses.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -16,7 +16,7 @@ import numpy as np
 
 from orthoglide.config.yamlfile import ConfigError
 from orthoglide.data import DEFAULT_MACHINE, shipped
-from orthoglide.config.job import STRATEGIES, load_job
+from orthoglide.config.job import OBJECTIVES, STRATEGIES, load_job
 from orthoglide.plan.planner import PlanError, plan_job, write_csv
 
 EXIT_USAGE = 2
@@ -57,14 +57,20 @@ def cmd_compare(args) -> int:
     from orthoglide.report.compare import compare_strategies, write_figures, write_summary
 
     job = _job(args)
+    if args.objective:
+        from dataclasses import replace
+
+        from orthoglide.config.job import DEFAULT_WEIGHTS, Objective
+        job = replace(job, objective=Objective(args.objective, **(DEFAULT_WEIGHTS if args.objective == "weighted" else {})))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = compare_strategies(job)
     write_summary(results, out / "summary.csv")
-    print(f"{'strategy':<11} {'max':>9} {'mean':>9} {'p95':>9}  feasible")
+    print(f"objective {job.objective.name}")
+    print(f"{'strategy':<11} {'max':>9} {'mean':>9} {'p95':>9} {'min w':>9}  feasible")
     for result in results:
         row = result.row()
-        print(f"{row['strategy']:<11} {row['max']:9.4f} {row['mean']:9.4f} {row['p95']:9.4f}  "
+        print(f"{row['strategy']:<11} {row['max']:9.4f} {row['mean']:9.4f} {row['p95']:9.4f} {row['min_w']:9.4f}  "
               f"{'yes' if row['feasible'] else 'no'}")
         for problem in result.problems:
             print(f"  {problem}")
@@ -363,6 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
     compare = commands.add_parser("compare", help="run every strategy on a job; write figures and summary.csv")
     compare.add_argument("job")
     compare.add_argument("--out", required=True, help="directory for the figures and summary.csv")
+    compare.add_argument("--objective", choices=OBJECTIVES, help="override the job's objective")
     compare.set_defaults(run=cmd_compare)
 
     workspace = commands.add_parser("workspace", help="map the reach and the best kappa and w in the table frame")

@@ -1,9 +1,10 @@
 """Comparing the redundancy strategies on one job, as the paper does: numbers and figures.
 
 `compare_strategies` plans the job with every strategy and summarises each (max, mean
-and 95th-percentile kappa, and whether it is feasible: planned, and every axis within
-its velocity and acceleration limits). `write_figures` draws them with matplotlib,
-which is an optional dependency (`pip install orthoglide[plot]`).
+and 95th-percentile kappa, least w, and whether it is feasible: planned, and every axis
+within its velocity and acceleration limits). `write_figures` draws them with
+matplotlib, which is an optional dependency (`pip install orthoglide[plot]`), among
+them the mechanism at each strategy's first and worst-kappa poses (the paper's Figs. 5-7).
 """
 
 from __future__ import annotations
@@ -31,8 +32,9 @@ class StrategyResult:
 
     def row(self) -> dict:
         k = self.plan.kappa if self.plan is not None else np.array([np.nan])
+        w = self.plan.manipulability if self.plan is not None else np.array([np.nan])
         return {"strategy": self.strategy, "max": float(np.max(k)), "mean": float(np.mean(k)),
-                "p95": float(np.percentile(k, 95)), "feasible": self.feasible}
+                "p95": float(np.percentile(k, 95)), "min_w": float(np.min(w)), "feasible": self.feasible}
 
 
 def compare_strategies(job: Job) -> list[StrategyResult]:
@@ -49,11 +51,35 @@ def compare_strategies(job: Job) -> list[StrategyResult]:
 
 def write_summary(results: list[StrategyResult], path: str | FilePath) -> None:
     with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["strategy", "max", "mean", "p95", "feasible"])
+        writer = csv.DictWriter(f, fieldnames=["strategy", "max", "mean", "p95", "min_w", "feasible"])
         writer.writeheader()
         for result in results:
             row = result.row()
-            writer.writerow({**row, **{k: f"{row[k]:.6g}" for k in ("max", "mean", "p95")}})
+            writer.writerow({**row, **{k: f"{row[k]:.6g}" for k in ("max", "mean", "p95", "min_w")}})
+
+
+def draw_mechanism(ax, job: Job, path_xy: np.ndarray, xy: np.ndarray, rho: np.ndarray, colour: str, label: str,
+                   dashed: bool = False) -> None:
+    """The mechanism in the fixed frame with the tool at xy (table frame) and joints rho: slider
+    travels and blocks, links, the table's travel and position, and the path carried by the table."""
+    machine, geometry = job.machine, job.machine.geometry
+    ls = "--" if dashed else "-"
+    table = geometry.table_origin + rho[0] * geometry.table_axis
+    tool = table + xy
+    for joint, origin, axis, position in ((machine.joints[1], geometry.slider_a_origin, geometry.slider_a_axis, rho[1]),
+                                          (machine.joints[2], geometry.slider_b_origin, geometry.slider_b_axis, rho[2])):
+        ends = np.array([origin + joint.min * axis, origin + joint.max * axis])
+        ax.plot(ends[:, 0], ends[:, 1], color="0.6", lw=4, solid_capstyle="butt", zorder=0)
+        block = origin + position * axis
+        ax.plot(*block, "s", color=colour, ms=8)
+        ax.plot([block[0], tool[0]], [block[1], tool[1]], color=colour, ls=ls, lw=2)
+    travel = np.array([geometry.table_origin + machine.joints[0].min * geometry.table_axis,
+                       geometry.table_origin + machine.joints[0].max * geometry.table_axis])
+    ax.plot(travel[:, 0], travel[:, 1], color="0.8", lw=6, solid_capstyle="butt", zorder=0)
+    ax.plot(*table, "D", color=colour, ms=7)
+    on_table = path_xy + table
+    ax.plot(on_table[:, 0], on_table[:, 1], color=colour, ls=ls, lw=0.8)
+    ax.plot(*tool, "o", color=colour, ms=5, label=label)
 
 
 def write_figures(job: Job, results: list[StrategyResult], out: str | FilePath) -> list[FilePath]:
@@ -114,6 +140,16 @@ def write_figures(job: Job, results: list[StrategyResult], out: str | FilePath) 
         ax.set_title(f"{r.strategy}: max {r.plan.kappa.max():.4g}, mean {r.plan.kappa.mean():.4g}", fontsize=9)
     axes[-1, 0].set_xlabel("t [s]")
     save(fig, "kappa_per_strategy.png")
+
+    fig, axes = plt.subplots(1, max(len(planned), 1), figsize=(4.2 * max(len(planned), 1), 4.6), squeeze=False)
+    for ax, r in zip(axes[0], planned):
+        worst = r.plan.worst
+        draw_mechanism(ax, job, r.plan.xy, r.plan.xy[0], r.plan.rho[0], "k", f"t = 0 (kappa {r.plan.kappa[0]:.3g})")
+        draw_mechanism(ax, job, r.plan.xy, r.plan.xy[worst], r.plan.rho[worst], "tab:red",
+                       f"worst, t = {r.plan.t[worst]:.2f} s (kappa {r.plan.kappa[worst]:.3g})", dashed=True)
+        ax.set(title=r.strategy, xlabel="x [m]", ylabel="y [m]", aspect="equal")
+        ax.legend(fontsize=7, loc="upper right")
+    save(fig, "poses.png")
 
     fig, ax = plt.subplots(figsize=(9, 4))
     for r in planned:
