@@ -22,7 +22,7 @@ import numpy as np
 
 from orthoglide.config.yamlfile import ConfigError
 from orthoglide.data import DEFAULT_MACHINE, shipped
-from orthoglide.config.job import STRATEGIES, load_job
+from orthoglide.config.job import OBJECTIVES, STRATEGIES, load_job
 from orthoglide.plan.planner import PlanError, plan_job, write_csv
 from orthoglide.plan.timelaw import TimeLawError
 
@@ -78,6 +78,11 @@ def cmd_compare(args) -> int:
     from orthoglide.report.compare import compare_strategies, write_figures, write_summary
 
     job = _job(args)
+    if args.objective:
+        from dataclasses import replace
+
+        from orthoglide.config.job import DEFAULT_WEIGHTS, Objective
+        job = replace(job, objective=Objective(args.objective, **(DEFAULT_WEIGHTS if args.objective == "weighted" else {})))
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -87,10 +92,11 @@ def cmd_compare(args) -> int:
     if all(result.plan is None for result in results):
         raise UserError(f"{args.job}: no strategy can plan the job; {results[0].strategy}: {results[0].problems[0]}")
     write_summary(results, out / "summary.csv")
-    print(f"{'strategy':<11} {'max':>9} {'mean':>9} {'p95':>9}  feasible")
+    print(f"objective {job.objective.name}")
+    print(f"{'strategy':<11} {'max':>9} {'mean':>9} {'p95':>9} {'min w':>9}  feasible")
     for result in results:
         row = result.row()
-        print(f"{row['strategy']:<11} {row['max']:9.4f} {row['mean']:9.4f} {row['p95']:9.4f}  "
+        print(f"{row['strategy']:<11} {row['max']:9.4f} {row['mean']:9.4f} {row['p95']:9.4f} {row['min_w']:9.4f}  "
               f"{'yes' if row['feasible'] else 'no'}")
         for problem in result.problems:
             print(f"  {problem}")
@@ -258,6 +264,106 @@ def cmd_sim_drives(args) -> int:
     return serve(args.bus, args.channel, nodes, positions=[positions[known[n]] for n in nodes])
 
 
+def cmd_workspace(args) -> int:
+    import time
+
+    from orthoglide.config.machine import load_machine
+    from orthoglide.plan.workspace import workspace_map
+
+    machine = load_machine(args.machine)
+    job = load_job(args.job)
+    if not 0.0001 <= args.step <= 0.1:
+        raise UserError(f"--step: give the lattice step in metres between 0.0001 and 0.1, got {args.step:g}")
+    began = time.perf_counter()
+    wmap = workspace_map(machine, args.step)
+    took = time.perf_counter() - began
+    print(f"{args.machine}: {wmap.kappa_best.size} points on a {args.step * 1e3:g} mm lattice along the table's axis, "
+          f"{took:.2f} s")
+    print(f"table at home ({machine.home[0] if machine.home is not None else 'mid-travel'}): "
+          f"{wmap.area(wmap.kappa_home):.3f} m^2, kappa min {np.min(wmap.kappa_home):.4f}")
+    print(f"table moving: {wmap.area(wmap.kappa_best):.3f} m^2, best kappa min {np.min(wmap.kappa_best):.4f}, "
+          f"best w max {np.max(wmap.w_best):.4f}")
+    xy = job.path.point(np.linspace(0.0, job.path.length, 2000))
+    inside = wmap.reachable(xy)
+    print(f"{args.job}: {100 * inside.mean():.1f} % of its path in the moving table's reach")
+    try:
+        from orthoglide.report.maps import draw_workspace
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        figure = draw_workspace(wmap, out / "workspace.png", {Path(args.job).name: xy},
+                                title=f"workspace of {Path(args.machine).name} in the table frame")
+    except ImportError:
+        raise UserError("workspace draws its map with matplotlib: pip install 'orthoglide[plot]'") from None
+    print(f"wrote {figure}")
+    return 0
+
+
+def _worst(job, strategy=None):
+    """(worst kappa, None) of the job's plan, or (None, why it cannot be planned)."""
+    try:
+        plan = plan_job(job, strategy)
+    except PlanError as exc:
+        return None, str(exc)
+    return float(plan.kappa.max()), None
+
+
+def cmd_place(args) -> int:
+    import yaml
+
+    from orthoglide.config.job import STRATEGIES
+    from orthoglide.plan.placement import placed_job, samples, search
+    from orthoglide.plan.workspace import workspace_map
+
+    job = load_job(args.job)
+    before, why = _worst(job)
+    candidates = search(job, workspace_map(job.machine, 0.005), rotate=args.rotate)
+    chosen, refused = None, []
+    for candidate in candidates:                       # best first: every strategy must stay within limits
+        placed = placed_job(job, candidate)
+        failing = [s for s in STRATEGIES if _worst(placed, s)[0] is None]
+        if not failing:
+            chosen = placed
+            break
+        refused.append(", ".join(failing))
+    if chosen is None:
+        raise UserError(f"{args.job}: no placement found that every strategy can plan"
+                        + (f" (best ones fail with {'; '.join(refused)})" if refused else " (nothing reaches the path)"))
+    after, _ = _worst(chosen)
+    p = chosen.placement
+    print(f"{args.job}: {job.strategy}, objective {job.objective.name}")
+    print(f"  as written: " + (f"worst kappa {before:.4f}" if before is not None else f"cannot be planned: {why}"))
+    print(f"  placed:     worst kappa {after:.4f}  placement offset [{p.offset[0]:.4f}, {p.offset[1]:.4f}] m, "
+          f"rotate_deg {p.rotate_deg:.3f}, scale {p.scale:g}")
+    with open(args.job) as f:
+        data = yaml.safe_load(f)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    def moved(name: str) -> str:                       # relative names stay valid from the new file
+        return name if os.path.isabs(name) else os.path.relpath(Path(args.job).resolve().parent / name,
+                                                                out.resolve().parent)
+
+    data["machine"] = moved(data["machine"])
+    if isinstance(data.get("gcode"), dict) and "file" in data["gcode"]:
+        data["gcode"]["file"] = moved(data["gcode"]["file"])
+    data["placement"] = {"offset": [round(p.offset[0], 6), round(p.offset[1], 6)],
+                         "rotate_deg": round(p.rotate_deg, 4), "scale": p.scale}
+    out.write_text(f"# {args.job} placed by 'orthoglide place': worst kappa "
+                   f"{'%.4f' % before if before is not None else 'unplannable'} -> {after:.4f}\n"
+                   + yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+    print(f"wrote {out}")
+    try:
+        from orthoglide.report.maps import draw_workspace
+        figure = draw_workspace(workspace_map(job.machine, 0.002), out.with_suffix(".png"),
+                                {"as written": samples(job.path, 2000), "placed": samples(chosen.path, 2000)},
+                                title=f"{Path(args.job).name}: worst kappa "
+                                      f"{'%.4f' % before if before is not None else 'unplannable'} -> {after:.4f}")
+        print(f"wrote {figure}")
+    except ImportError:
+        print("note: no figure: matplotlib is missing (pip install 'orthoglide[plot]')")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="orthoglide", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log what the controller does")
@@ -308,7 +414,21 @@ def build_parser() -> argparse.ArgumentParser:
     compare = commands.add_parser("compare", help="run every strategy on a job; write figures and summary.csv")
     compare.add_argument("job")
     compare.add_argument("--out", required=True, help="directory for the figures and summary.csv")
+    compare.add_argument("--objective", choices=OBJECTIVES, help="override the job's objective")
     compare.set_defaults(run=cmd_compare)
+
+    workspace = commands.add_parser("workspace", help="map the reach and the best kappa and w in the table frame")
+    workspace.add_argument("--machine", default=str(shipped(DEFAULT_MACHINE)), help="machine file")
+    workspace.add_argument("--job", default=str(shipped("jobs/paper-circle.yaml")), help="job whose path is drawn")
+    workspace.add_argument("--step", type=float, default=0.001, help="lattice step in metres (default 0.001)")
+    workspace.add_argument("--out", required=True, help="directory for workspace.png")
+    workspace.set_defaults(run=cmd_workspace)
+
+    place = commands.add_parser("place", help="find where on the table the job's path is best conditioned")
+    place.add_argument("job")
+    place.add_argument("--rotate", action="store_true", help="search the part's rotation too")
+    place.add_argument("--out", required=True, help="the job with its placement, as YAML (and a .png beside it)")
+    place.set_defaults(run=cmd_place)
     return parser
 
 

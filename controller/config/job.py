@@ -1,8 +1,10 @@
 """Job files: which machine, which redundancy strategy, and the path on the work-piece.
 
 A job is read whole and checked before anything else happens; every mistake is a
-`ConfigError` naming the file, the line and the key. Paths are given in the table
-frame as segments (`line`, `arc`, `circle`) or as G-code (`gcode`), see the README.
+`ConfigError` naming the file, the line and the key. Paths are given as segments
+(`line`, `arc`, `circle`) or as G-code (`gcode`), in the part's coordinates, and
+`placement` puts the part on the table (the segments are placed here, before planning);
+`objective` says what the redundancy is resolved for. See the README.
 """
 
 from __future__ import annotations
@@ -16,10 +18,28 @@ from pathlib import Path as FilePath
 from orthoglide.config.limits import MAX_CYCLES, MAX_JOB_DURATION
 from orthoglide.config.yamlfile import ConfigError, Section, load_section
 from orthoglide.config.machine import Machine, load_machine
-from orthoglide.model.path import Arc, Line, Path, Segment
+from orthoglide.model.path import Arc, Line, Path, Placement, Segment
 from orthoglide.model.profile import PathLimits, feed_for_duration
 
 STRATEGIES = ("fixed", "least_norm", "optimal", "global")
+OBJECTIVES = ("kappa", "manipulability", "weighted")
+
+
+@dataclass(frozen=True)
+class Objective:
+    """What the optimising strategies minimise at each pose (see orthoglide.plan.objective).
+
+    `kappa`: the condition number; `manipulability`: 1/w, w = sqrt(det(J J^T));
+    `weighted`: kappa plus `limits` times the joints' closeness to their travel ends
+    plus `singularities` times the closeness to both kinds of singularity.
+    """
+
+    name: str = "kappa"
+    limits: float = 0.0
+    singularities: float = 0.0
+
+
+DEFAULT_WEIGHTS = {"limits": 0.1, "singularities": 0.1}
 
 
 @dataclass(frozen=True)
@@ -29,6 +49,8 @@ class Job:
     strategy: str
     path: Path
     initial_table_position: float | None
+    objective: Objective = Objective()
+    placement: Placement = Placement()      # already applied to `path`; kept to write the job back
 
     @property
     def path_limits(self) -> PathLimits:
@@ -52,16 +74,16 @@ def _direction(section: Section) -> float:
     return 1.0 if section.string("direction", "ccw", choices=("ccw", "cw")) == "ccw" else -1.0
 
 
-def _line(section: Section, start: tuple[float, float], limits: PathLimits) -> Line:
+def _line(section: Section, start: tuple[float, float], limits: PathLimits, scale: float) -> Line:
     end = section.vector("to", 2)
     if math.dist(start, end) < 1e-9:
         raise section.error("to", f"ends where it starts ({end[0]:g}, {end[1]:g}): a line needs a length")
-    segment = Line(start, end, _feed(section, math.dist(start, end), limits))
+    segment = Line(start, end, _feed(section, scale * math.dist(start, end), limits))
     section.done()
     return segment
 
 
-def _arc(section: Section, start: tuple[float, float], limits: PathLimits) -> Arc:
+def _arc(section: Section, start: tuple[float, float], limits: PathLimits, scale: float) -> Arc:
     centre = section.vector("centre", 2)
     radius = math.dist(start, centre)
     if radius < 1e-9:
@@ -81,12 +103,12 @@ def _arc(section: Section, start: tuple[float, float], limits: PathLimits) -> Ar
     else:
         sweep_deg = section.number("sweep_deg", above=0.0, max=3600.0, unit="degrees")
         sweep = direction * math.radians(sweep_deg)
-    segment = Arc(centre, radius, start_angle, sweep, _feed(section, radius * abs(sweep), limits))
+    segment = Arc(centre, radius, start_angle, sweep, _feed(section, scale * radius * abs(sweep), limits))
     section.done()
     return segment
 
 
-def _circle(section: Section, start: tuple[float, float] | None, limits: PathLimits) -> Arc:
+def _circle(section: Section, start: tuple[float, float] | None, limits: PathLimits, scale: float) -> Arc:
     centre = section.vector("centre", 2)
     diameter = section.number("diameter", above=0.0, unit="m")
     start_angle = math.radians(section.number("start_angle_deg", 0.0, min=-360.0, max=360.0))
@@ -97,7 +119,7 @@ def _circle(section: Section, start: tuple[float, float] | None, limits: PathLim
     if start is not None and math.dist(start, arc_start) > 1e-9:
         raise section.here_error(f"starts at ({arc_start[0]:.6g}, {arc_start[1]:.6g}) but the path "
                                  f"is at ({start[0]:.6g}, {start[1]:.6g}); add a line to it first")
-    segment = Arc(centre, radius, start_angle, sweep, _feed(section, radius * abs(sweep), limits))
+    segment = Arc(centre, radius, start_angle, sweep, _feed(section, scale * radius * abs(sweep), limits))
     section.done()
     return segment
 
@@ -105,14 +127,16 @@ def _circle(section: Section, start: tuple[float, float] | None, limits: PathLim
 _SEGMENT_READERS = {"line": _line, "arc": _arc, "circle": _circle}
 
 
-def _segments(root: Section, limits: PathLimits, cycle_time: float) -> tuple[Segment, ...]:
+def _segments(root: Section, limits: PathLimits, cycle_time: float, scale: float) -> tuple[Segment, ...]:
+    """The path as written, in the part's coordinates; a `duration` holds for the placed (scaled) segment."""
     start = root.vector("start", 2, None)
     if "gcode" in root:
         if "path" in root:
             raise root.error("gcode", "give either path or gcode, not both")
         from orthoglide.config.gcode import read_gcode_section
         segments = read_gcode_section(root.section("gcode"), start, limits)
-        _check_duration(segments, limits, cycle_time, lambda i, message: root.error("gcode", f"move {i + 1}: {message}"))
+        _check_duration(segments, limits, cycle_time, scale,
+                        lambda i, message: root.error("gcode", f"move {i + 1}: {message}"))
         return segments
     segments: list[Segment] = []
     where: list[tuple[int | None, str]] = []
@@ -131,24 +155,25 @@ def _segments(root: Section, limits: PathLimits, cycle_time: float) -> tuple[Seg
         here = segments[-1].end if segments else start
         if here is None and kind != "circle":
             raise root.error("start", f"is needed: path[{index}] is a {kind}, which starts where the path is")
-        segments.append(_SEGMENT_READERS[kind](body, here, limits))
+        segments.append(_SEGMENT_READERS[kind](body, here, limits, scale))
         where.append((line, f"path[{index}].{kind}"))
-    _check_duration(tuple(segments), limits, cycle_time, lambda i, message: ConfigError(root.file, *where[i], message))
+    _check_duration(tuple(segments), limits, cycle_time, scale, lambda i, message: ConfigError(root.file, *where[i], message))
     return tuple(segments)
 
 
-def _check_duration(segments: tuple[Segment, ...], limits: PathLimits, cycle_time: float, error_at) -> None:
+def _check_duration(segments: tuple[Segment, ...], limits: PathLimits, cycle_time: float, scale: float,
+                    error_at) -> None:
     """Refuse a path past the limits on input (`MAX_JOB_DURATION`, `MAX_CYCLES`), at the
     segment that crosses them, before any planning asks for that many samples.
 
     The path up to a segment takes at least as long as each of: sum(length / feed) (no
     segment is faster than its feed), 2 sqrt(length / a) (bang-bang acceleration from
-    rest to rest) and (32 length / j)^(1/3) (bang-bang jerk).
+    rest to rest) and (32 length / j)^(1/3) (bang-bang jerk), lengths as placed (`scale`).
     """
     time_at_feeds = length = 0.0
     for index, segment in enumerate(segments):
-        time_at_feeds += segment.length / segment.feed
-        length += segment.length
+        time_at_feeds += scale * segment.length / segment.feed
+        length += scale * segment.length
         least = max(time_at_feeds, 2.0 * math.sqrt(length / limits.max_acceleration),
                     (32.0 * length / limits.max_jerk) ** (1.0 / 3.0))
         cycles = least / cycle_time
@@ -157,6 +182,29 @@ def _check_duration(segments: tuple[Segment, ...], limits: PathLimits, cycle_tim
                     else f"{cycles:.3g} cycles of {cycle_time * 1e3:g} ms, more than MAX_CYCLES, {MAX_CYCLES:,}")
             raise error_at(index, f"the path takes at least {least:.6g} s up to here: {what} "
                                   "(see the README's limits on input)")
+
+
+def _placement(root: Section) -> Placement:
+    if "placement" not in root:
+        return Placement()
+    section = root.section("placement")
+    offset = section.vector("offset", 2, (0.0, 0.0))
+    rotate = section.number("rotate_deg", 0.0, min=-360.0, max=360.0, unit="degrees")
+    scale = section.number("scale", 1.0, above=0.0, max=1000.0)
+    section.done()
+    return Placement(offset, rotate, scale)
+
+
+def _objective(root: Section) -> Objective:
+    name = root.string("objective", "kappa", choices=OBJECTIVES)
+    if "objective_weights" not in root:
+        return Objective(name, **(DEFAULT_WEIGHTS if name == "weighted" else {}))
+    if name != "weighted":
+        raise root.error("objective_weights", f"only applies to objective: weighted, not {name}")
+    section = root.section("objective_weights")
+    weights = {key: section.number(key, default, min=0.0, max=1e6) for key, default in DEFAULT_WEIGHTS.items()}
+    section.done()
+    return Objective(name, **weights)
 
 
 def load_job(path: str | FilePath) -> Job:
@@ -178,6 +226,8 @@ def load_job(path: str | FilePath) -> Job:
             raise root.error("initial_table_position", f"must be within the table's soft limits "
                              f"{table.soft_min:.9g}..{table.soft_max:.9g} m, got {initial:g}")
     limits = PathLimits(machine.motion.max_path_acceleration, machine.motion.max_path_jerk)
-    segments = _segments(root, limits, machine.motion.cycle_time)
+    objective = _objective(root)
+    placement = _placement(root)
+    segments = _segments(root, limits, machine.motion.cycle_time, placement.scale)
     root.done()
-    return Job(str(path), machine, strategy, Path(segments), initial)
+    return Job(str(path), machine, strategy, placement.path(Path(segments)), initial, objective, placement)
