@@ -28,6 +28,11 @@ class Entry(NamedTuple):
         """The PDO mapping parameter value that maps this entry (CiA 301 7.5.2.36)."""
         return self.index << 16 | self.subindex << 8 | self.bits
 
+    @classmethod
+    def of_mapping(cls, value: int) -> Entry:
+        """The entry a PDO mapping parameter value maps."""
+        return cls(value >> 16 & 0xFFFF, value >> 8 & 0xFF, value & 0xFF)
+
 
 # ---------------------------------------------------------------- object dictionary
 #                                  index   sub  bits   CiA name (unit)
@@ -45,7 +50,23 @@ TPDO1_TRANSMISSION_TYPE: Final =    Entry(0x1800, 2, 8)    # TPDO1 communication
 TPDO1_MAPPED_OBJECTS: Final =       Entry(0x1A00, 0, 8)    # TPDO1 mapping: number of objects
 RPDO1_MAPPING_PARAMETER: Final = 0x1600   # sub-index n (1..) maps the n-th object
 TPDO1_MAPPING_PARAMETER: Final = 0x1A00
+TPDO1_INHIBIT_TIME: Final =         Entry(0x1800, 3, 16)   # TPDO1 communication: inhibit time (100 us)
+TPDO1_EVENT_TIMER: Final =          Entry(0x1800, 5, 16)   # TPDO1 communication: event timer (ms)
+COMMUNICATION_CYCLE_PERIOD: Final = Entry(0x1006, 0, 32)   # Communication cycle period (us)
+CONSUMER_HEARTBEAT_TIME: Final =    Entry(0x1016, 1, 32)   # Consumer heartbeat time 1: node << 16 | ms
+ERROR_BEHAVIOUR: Final =            Entry(0x1029, 1, 8)    # Error behaviour: communication error
+# PDO n's parameters: communication at base + n - 1 (sub 1 COB-ID, 2 transmission type,
+# 3 inhibit time, 5 event timer), mapping at base + n - 1 (sub 0 count, sub k the k-th object)
+RPDO_COMMUNICATION: Final = 0x1400
+RPDO_MAPPING_PARAMETERS: Final = 0x1600
+TPDO_COMMUNICATION: Final = 0x1800
+TPDO_MAPPING_PARAMETERS: Final = 0x1A00
+PDO_COB_ID: Final = 1
+PDO_TRANSMISSION_TYPE: Final = 2
+PDO_INHIBIT_TIME: Final = 3
+PDO_EVENT_TIMER: Final = 5
 # CiA 402 device profile
+ABORT_CONNECTION_OPTION: Final =    Entry(0x6007, 0, 16)   # Abort connection option code
 ERROR_CODE: Final =                 Entry(0x603F, 0, 16)   # Error code (last EMCY code)
 CONTROLWORD: Final =                Entry(0x6040, 0, 16)   # Controlword
 STATUSWORD: Final =                 Entry(0x6041, 0, 16)   # Statusword
@@ -68,6 +89,18 @@ PDO_INVALID: Final = 1 << 31          # 1: the PDO does not exist (set while rem
 PDO_NO_RTR: Final = 1 << 30
 TRANSMISSION_SYNC_EVERY: Final = 1    # transmission type 1: on every SYNC
 TRANSMISSION_SYNC_MAX: Final = 240    # 0..240: synchronous (an RPDO acts on the next SYNC)
+TRANSMISSION_EVENT_MANUFACTURER: Final = 254   # event-driven (manufacturer-specific)
+TRANSMISSION_EVENT_PROFILE: Final = 255        # event-driven (device profile)
+
+# Error behaviour (0x1029 sub 1) on a communication error, e.g. a lost heartbeat
+ERROR_BEHAVIOUR_PRE_OPERATIONAL: Final = 0   # NMT pre-operational (if operational)
+ERROR_BEHAVIOUR_NO_CHANGE: Final = 1
+ERROR_BEHAVIOUR_STOPPED: Final = 2
+# Abort connection option code (0x6007): what the drive does when the master is lost
+ABORT_CONNECTION_NONE: Final = 0
+ABORT_CONNECTION_FAULT: Final = 1
+ABORT_CONNECTION_DISABLE_VOLTAGE: Final = 2
+ABORT_CONNECTION_QUICK_STOP: Final = 3
 
 DEVICE_PROFILE_DRIVES: Final = 402   # device type (0x1000) bits 0..15 of a CiA 402 drive
 
@@ -134,6 +167,8 @@ SW_STATES: Final = {
     'FAULT':                  (0x4F, 0x08),
 }
 SW_FAULT: Final = 0x0008                 # bit 3
+SW_QUICK_STOP: Final = 0x0020            # bit 5, active low: 0 = quick stop active
+SW_WARNING: Final = 0x0080               # bit 7
 SW_VOLTAGE_ENABLED: Final = 0x0010       # bit 4
 SW_REMOTE: Final = 0x0200                # bit 9: the controlword is obeyed
 SW_CSP_FOLLOWING: Final = 0x1000         # bit 12 in CSP: the drive follows the target
@@ -254,6 +289,8 @@ EMCY_REGISTER: Final = {
 }
 
 # ---------------------------------------------------------------- SDO abort codes (CiA 301 7.2.4.3.17)
+ABORT_NO_OBJECT: Final = 0x06020000         # object does not exist in the object dictionary
+ABORT_NO_SUBINDEX: Final = 0x06090011       # sub-index does not exist
 ABORT_CANNOT_MAP: Final = 0x06040041        # object cannot be mapped to the PDO
 ABORT_PDO_LENGTH: Final = 0x06040042        # number and length of mapped objects too long
 ABORT_INCOMPATIBLE: Final = 0x06040043      # general parameter incompatibility

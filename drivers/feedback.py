@@ -27,6 +27,7 @@ from canopen.emcy import EmcyError
 
 from . import cia402 as ds
 from . import frames
+from .pdo import PdoLayout
 
 logger = logging.getLogger(__name__)
 
@@ -128,22 +129,25 @@ class Feedback(can.Listener):
     arrived in, keeps feedback matched to its SYNC however late the bus thread runs.
     """
 
-    def __init__(self, node_ids: Sequence[int]):
-        self.records = np.zeros(len(node_ids), frames.TPDO1_DTYPE)
+    def __init__(self, node_ids: Sequence[int], layout: PdoLayout = frames.TPDO1_LAYOUT):
+        """layout: the TPDO1 every drive sends (statusword and position actual value among it)."""
+        nbytes = layout.nbytes
+        self.nbytes = nbytes
+        self.records = np.zeros(len(node_ids), layout.dtype)
         self.statusword = self.records["statusword"]
         self.position_actual_value = self.records["position_actual_value"]
         self.received_cycle = np.full(len(node_ids), -1, np.int64)
         self.malformed = 0            # TPDO1s of the wrong length, dropped
         self._lock = threading.Lock()
         self._bytes = memoryview(self.records.view(np.uint8))
-        self._slots = {frames.TPDO1 + node_id: (i, slice(frames.PDO1_BYTES * i, frames.PDO1_BYTES * (i + 1)))
+        self._slots = {frames.TPDO1 + node_id: (i, slice(nbytes * i, nbytes * (i + 1)))
                        for i, node_id in enumerate(node_ids)}
 
     def on_message_received(self, msg: can.Message) -> None:
         slot = self._slots.get(msg.arbitration_id)
         if slot is None:
             return
-        if len(msg.data) != frames.PDO1_BYTES:
+        if len(msg.data) != self.nbytes:
             self.malformed += 1
             return
         index, where = slot

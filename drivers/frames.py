@@ -5,10 +5,11 @@ This module owns the layout of every frame the drive layer builds or reads by ha
 drive and the tests encode them one way. SDO frames are left to python-canopen.
 
 RPDO1 is controlword (0x6040, u16) + target position (0x607A, i32), TPDO1 is statusword
-(0x6041, u16) + position actual value (0x6064, i32): 6 bytes each, little-endian. The
-numpy dtypes below are those layouts, so a whole job's RPDOs are encoded in one
-vectorised step before it starts and a TPDO is decoded by copying its 6 bytes into a
-record array.
+(0x6041, u16) + position actual value (0x6064, i32): 6 bytes each, little-endian. Their
+layouts are `pdo.PdoLayout`s read from the object dictionary (the project's EDS by
+default, a drive's own when given), so a whole job's RPDOs are encoded in one
+vectorised step before it starts and a TPDO is decoded by copying its bytes into a
+record array of the layout's dtype.
 
 Hot path: `Rpdo1Stream.frame(cycle)` points one reusable `can.Message` at that cycle's
 6 bytes of a prebuilt buffer; the loop only calls `bus.send(...)` on it. Messages carry
@@ -24,6 +25,8 @@ from typing import Final
 import can
 import numpy as np
 
+from .pdo import PdoLayout, shipped_layouts
+
 # ---------------------------------------------------------------- COB-IDs (CiA 301 pre-defined set)
 NMT: Final = 0x000
 SYNC: Final = 0x080
@@ -35,10 +38,11 @@ SDO_REQUEST: Final = 0x600   # + node id, client to server
 HEARTBEAT: Final = 0x700     # + node id
 
 # ---------------------------------------------------------------- payload layouts
-RPDO1_DTYPE: Final = np.dtype([("controlword", "<u2"), ("target_position", "<i4")])
-TPDO1_DTYPE: Final = np.dtype([("statusword", "<u2"), ("position_actual_value", "<i4")])
-PDO1_BYTES: Final = 6
-_PDO1: Final = struct.Struct("<Hi")
+RPDO1_LAYOUT, TPDO1_LAYOUT = shipped_layouts()
+RPDO1_DTYPE: Final = RPDO1_LAYOUT.dtype
+TPDO1_DTYPE: Final = TPDO1_LAYOUT.dtype
+PDO1_BYTES: Final = RPDO1_LAYOUT.nbytes
+_PDO1: Final = RPDO1_LAYOUT.struct
 _EMCY: Final = struct.Struct("<HB5s")    # error code, error register, manufacturer data
 
 INT32: Final = np.iinfo(np.int32)
@@ -64,7 +68,8 @@ def decode_tpdo1(data: bytes) -> tuple[int, int]:
     return _PDO1.unpack(data)
 
 
-def encode_rpdo1_array(controlword: int, target_positions: np.ndarray) -> bytes:
+def encode_rpdo1_array(controlword: int, target_positions: np.ndarray,
+                       layout: PdoLayout = RPDO1_LAYOUT) -> bytes:
     """The RPDO1 payloads of N cycles at once: 6 * N bytes, cycle k at [6k, 6k + 6)."""
     targets = np.asarray(target_positions)
     if targets.ndim != 1 or targets.dtype.kind not in "iu":
@@ -74,10 +79,9 @@ def encode_rpdo1_array(controlword: int, target_positions: np.ndarray) -> bytes:
         raise ValueError("target positions outside int32")
     if not 0 <= controlword <= 0xFFFF:
         raise ValueError(f"controlword must be u16, got {controlword!r}")
-    payloads = np.empty(targets.shape, RPDO1_DTYPE)
-    payloads["controlword"] = controlword
-    payloads["target_position"] = targets
-    return payloads.tobytes()
+    if not targets.size:
+        return b""
+    return layout.encode({"controlword": controlword, "target_position": targets})
 
 
 def encode_nmt(command: int, node_id: int) -> bytes:
@@ -116,17 +120,19 @@ def sync_message() -> can.Message:
 class Rpdo1Stream:
     """The RPDO1 frames of one node for a whole job, encoded before the job starts."""
 
-    def __init__(self, node_id: int, target_positions: np.ndarray, controlword: int):
+    def __init__(self, node_id: int, target_positions: np.ndarray, controlword: int,
+                 layout: PdoLayout = RPDO1_LAYOUT):
         """Encode target_positions (N,) counts with one controlword for every cycle."""
         self.node_id = node_id
-        self.payload = encode_rpdo1_array(controlword, target_positions)
-        self.cycles = len(self.payload) // PDO1_BYTES
-        self.message = message(RPDO1 + node_id, bytes(PDO1_BYTES))
+        self.nbytes = layout.nbytes
+        self.payload = encode_rpdo1_array(controlword, target_positions, layout)
+        self.cycles = len(self.payload) // self.nbytes
+        self.message = message(RPDO1 + node_id, bytes(self.nbytes))
 
     def frame(self, cycle: int) -> can.Message:
         """The reusable message, now carrying `cycle`'s payload: pass it to bus.send."""
         if not 0 <= cycle < self.cycles:
             raise IndexError(f"cycle {cycle} outside the stream's 0..{self.cycles - 1}")
-        start = PDO1_BYTES * cycle
-        self.message.data = self.payload[start:start + PDO1_BYTES]
+        start = self.nbytes * cycle
+        self.message.data = self.payload[start:start + self.nbytes]
         return self.message

@@ -5,23 +5,33 @@ person without hardware can run the whole CSP job against nodes that the control
 cannot tell from real drives: it reaches them through the same bus, node ids, EDS,
 NMT, SDO, PDO, heartbeat and EMCY as it would a servo on the machine.
 
-Each node has:
-  - the object dictionary of config/orthoglide-drive.eds, served by python-canopen's
-    `LocalNode` SDO server (expedited and segmented transfers); the live objects
-    (statusword, position actual value, ...) are read from the simulation;
+Each node is built from an EDS or DCF (the project's own by default, or any vendor's,
+read by `eds.load`) and behaves as that drive does out of the box:
+  - its object dictionary, served by python-canopen's `LocalNode` SDO server (expedited
+    and segmented transfers): objects the file lacks do not exist (SDO abort 0x06020000);
+    the live objects (statusword, position actual value, ...) are read from the simulation;
   - NMT: reset node / reset communication (boot-up frame 0x700+n with 0x00, then
-    PRE-OPERATIONAL), start, stop, enter pre-operational; heartbeat produced at the
+    PRE-OPERATIONAL; reset communication restores 0x1000..0x1FFF, the PDOs included, to
+    the file's values), start, stop, enter pre-operational; heartbeat produced at the
     period written to 0x1017;
+  - every PDO the file has, with the file's COB-IDs, transmission types and mappings:
+    the default PDOs are active until disabled. RPDOs are decoded with their mapping and
+    act on the next SYNC (synchronous types) or at once (254, 255); TPDOs of types 0..240
+    go out on every n-th SYNC in NMT OPERATIONAL. Remapping follows CiA 301 7.5.2.36
+    (PDO invalid, count 0, entries, count, valid), and what no PDO can carry (an object
+    the file lacks, more than 64 bits, a type of 241..251, a 29-bit COB-ID, another
+    CAN-ID while valid) is refused with the CiA 301 SDO abort code;
   - the CiA 402 state machine of `cia402.TRANSITIONS`, driven by controlword writes by
-    SDO (at once) and by RPDO1 (on the next SYNC, as synchronous RPDOs are);
+    SDO (at once) and by RPDO (on the next SYNC), in the modes 0x6502 lists; modes of
+    operation display (0x6061) follows 0x6060 after `mode_switch_delay`;
   - CSP: on each SYNC, in NMT OPERATIONAL and OPERATION ENABLED, the last target
     received becomes the position demand; the servo is one cycle of transport delay and
     a first-order lag (time constant `time_constant`, cycle from 0x60C2) in counts;
-  - TPDO1 (statusword, position actual value) sent on every SYNC in NMT OPERATIONAL;
   - a drive-side following error check (|demand - actual| > 0x6065) -> FAULT + EMCY;
-  - PDO configuration checks: the default mapping (RPDO1 = 0x6040 + 0x607A, TPDO1 =
-    0x6041 + 0x6064), the default COB-IDs and TPDO transmission type 1 are all it can
-    do, and anything else is refused with the CiA 301 SDO abort code.
+  - a heartbeat consumer (0x1016): once a consumed node's first heartbeat has come, a
+    heartbeat overdue by its consumer time is EMCY 0x8130, the reaction of 0x6007 (fault
+    by default: the drive leaves OPERATION ENABLED) and the NMT state of 0x1029;
+  - optionally, a FAULT at power-on (`power_on_fault`, an EMCY code), reset by a fault reset.
 
 Faults can be injected (`SimulatedDrives.inject`) until `recover`: 'following_error'
 (the servo stalls: the actual position stops moving), 'drive_fault' (FAULT at once with
@@ -34,8 +44,10 @@ SYNCs (the servo moves only on SYNC); the quick stop ramp (the drive stops at on
 stays in QUICK STOP ACTIVE, quick stop option code 6); the fault reaction time (FAULT
 REACTION ACTIVE is passed through at once) and any brake; the following error time out
 (0x6066: the first cycle over the window faults); reactions to leaving NMT OPERATIONAL
-(the 402 state is kept); RTR, event-driven and every-n-th-SYNC PDOs, SDO block transfer
-(canopen's server has none), LSS, the SYNC counter, heartbeat consumption, EMCY inhibit
+(the 402 state is kept); RTR and event-driven TPDOs (types 254 and 255 send nothing,
+inhibit time and event timer are stored only), type 0 TPDOs (sent on every SYNC), RPDO
+objects other than the controlword and the target position (ignored), SDO block transfer
+(canopen's server has none), LSS, the SYNC counter, 0x1006 (stored only), EMCY inhibit
 time and non-volatile storage. Positions survive a reset, like an absolute encoder's.
 
 All nodes share one bus connection and one thread, so that three drives and the
@@ -51,7 +63,7 @@ import signal
 import threading
 import time
 from pathlib import Path
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, Sequence
 
 import can
 import canopen
@@ -59,7 +71,9 @@ from canopen.sdo import SdoAbortedError
 
 from . import EDS_PATH
 from . import cia402 as ds
+from . import eds
 from . import frames
+from .pdo import PdoLayout, PdoLayoutError
 
 logger = logging.getLogger(__name__)
 
@@ -67,33 +81,85 @@ FAULTS = ('following_error', 'drive_fault', 'lost_heartbeat', 'silent')
 INJECTED_FAULT_CODE = ds.EMCY_CONTINUOUS_OVERCURRENT     # the EMCY of 'drive_fault'
 _POWERED = ('SWITCHED ON', 'OPERATION ENABLED', 'QUICK STOP ACTIVE')
 _IDLE_WAIT = 0.02     # s: longest the serving thread blocks, so that stop() is prompt
-
-
-class _PdoSpec(NamedTuple):
-    """One PDO as this drive implements it: the only configuration it can do."""
-
-    cob_base: int                          # COB-ID = cob_base + node id, 11-bit only
-    cob_id: ds.Entry
-    transmission_type: ds.Entry
-    supports_type: Callable[[int], bool]
-    mapped_objects: ds.Entry               # mapping sub-index 0; sub n maps mapping[n - 1]
-    mapping: tuple[ds.Entry, ...]
-
-
-#: RPDO1 acts on the next SYNC whatever its synchronous type; TPDO1 goes out on every SYNC.
-_RPDO1 = _PdoSpec(frames.RPDO1, ds.RPDO1_COB_ID, ds.RPDO1_TRANSMISSION_TYPE,
-                  lambda t: t <= ds.TRANSMISSION_SYNC_MAX, ds.RPDO1_MAPPED_OBJECTS, ds.RPDO1_MAPPING)
-_TPDO1 = _PdoSpec(frames.TPDO1, ds.TPDO1_COB_ID, ds.TPDO1_TRANSMISSION_TYPE,
-                  lambda t: t == ds.TRANSMISSION_SYNC_EVERY, ds.TPDO1_MAPPED_OBJECTS, ds.TPDO1_MAPPING)
+_EXTENDED_FRAME = 1 << 29          # PDO COB-ID bit 29: a 29-bit identifier
+_CAN_ID = 0x7FF
 
 
 class _Pdo:
-    """A simulated node's state of one PDO."""
+    """A simulated node's state of one PDO, as its communication and mapping parameters say."""
 
-    def __init__(self, spec: _PdoSpec):
-        self.spec = spec
-        self.valid = False      # COB-ID bit 31 clear: the PDO exists
-        self.mapped = 0         # number of mapped objects (mapping sub-index 0)
+    def __init__(self, pdo: eds.Pdo, node_id: int):
+        self.pdo = pdo
+        self.message = frames.message(0, b"")
+        self.node_id = node_id
+
+    def load(self, drive: SimulatedDrive) -> None:
+        """Read the parameters (stored, else the file's) into the simulation's state."""
+        cob_id = drive._value(self.pdo.entry(ds.PDO_COB_ID, 32), ds.PDO_INVALID)
+        self.valid = not cob_id & ds.PDO_INVALID
+        self.cob_id = cob_id & _CAN_ID
+        self.transmission_type = drive._value(self.pdo.entry(ds.PDO_TRANSMISSION_TYPE, 8),
+                                              ds.TRANSMISSION_EVENT_PROFILE)
+        self.count = drive._value(ds.Entry(self.pdo.mapping, 0, 8), 0)
+        self.mapping = [ds.Entry.of_mapping(drive._value(ds.Entry(self.pdo.mapping, n, 32), 0))
+                        for n in range(1, self._subs(drive) + 1)]
+        self.syncs = 0
+        self._relayout(drive)
+
+    def _subs(self, drive: SimulatedDrive) -> int:
+        mapping = drive.node.object_dictionary.get(self.pdo.mapping)
+        return 0 if mapping is None else max(mapping.subindices)
+
+    def _relayout(self, drive: SimulatedDrive) -> None:
+        try:
+            self.layout = PdoLayout.of(drive.node.object_dictionary, self.mapping[:self.count])
+        except PdoLayoutError:            # the file's own default cannot be sent: the PDO is dead
+            self.layout = None
+        self.struct = None if self.layout is None else self.layout.struct
+        self.message.arbitration_id = self.cob_id
+
+    @property
+    def active(self) -> bool:
+        return self.valid and self.layout is not None and self.count > 0
+
+    def write_communication(self, drive: SimulatedDrive, subindex: int, value: int) -> None:
+        if subindex == ds.PDO_COB_ID:
+            if value & _EXTENDED_FRAME or (self.valid and not value & ds.PDO_INVALID
+                                           and value & _CAN_ID != self.cob_id):
+                raise SdoAbortedError(ds.ABORT_VALUE_RANGE)
+            self.valid = not value & ds.PDO_INVALID
+            self.cob_id = value & _CAN_ID
+            self.message.arbitration_id = self.cob_id
+        elif subindex == ds.PDO_TRANSMISSION_TYPE:
+            if ds.TRANSMISSION_SYNC_MAX < value < ds.TRANSMISSION_EVENT_MANUFACTURER:
+                raise SdoAbortedError(ds.ABORT_VALUE_RANGE)
+            self.transmission_type = value
+            self.syncs = 0
+        elif subindex == ds.PDO_INHIBIT_TIME and self.valid:
+            raise SdoAbortedError(ds.ABORT_DEVICE_STATE)     # CiA 301: only while invalid
+        drive._pdos_changed()
+
+    def write_mapping(self, drive: SimulatedDrive, subindex: int, value: int) -> None:
+        """CiA 301 7.5.2.36: change a mapping only with the PDO invalid and sub 0 at 0."""
+        if self.valid:
+            raise SdoAbortedError(ds.ABORT_DEVICE_STATE)
+        od = drive.node.object_dictionary
+        try:
+            if subindex == 0:
+                if value > len(self.mapping):
+                    raise SdoAbortedError(ds.ABORT_PDO_LENGTH)
+                PdoLayout.of(od, self.mapping[:value])
+                self.count = value
+                self._relayout(drive)
+            elif self.count != 0:
+                raise SdoAbortedError(ds.ABORT_DEVICE_STATE)
+            else:
+                entry = ds.Entry.of_mapping(value)
+                PdoLayout.of(od, [entry])
+                self.mapping[subindex - 1] = entry
+        except PdoLayoutError as exc:
+            raise SdoAbortedError(exc.abort) from None
+        drive._pdos_changed()
 
 
 class SimulatedDrive:
@@ -103,10 +169,10 @@ class SimulatedDrive:
     are the simulation's state, for tests to look at.
     """
 
-    def __init__(self, network: canopen.Network, node_id: int, eds: str | Path,
-                 position: int, time_constant: float):
+    def __init__(self, network: canopen.Network, node_id: int, eds_path: str | Path,
+                 position: int, time_constant: float, mode_switch_delay: float = 0.0):
         self.id = node_id
-        self.node = network.create_node(node_id, canopen.import_od(str(eds), node_id))
+        self.node = network.create_node(node_id, eds.load(eds_path, node_id))
         # The simulation produces the heartbeat itself (see SimulatedDrives); canopen's
         # NmtSlave would start a second producer, in a thread of its own, on 0x1017 writes.
         self.node._write_callbacks.remove(self.node.nmt.on_write)
@@ -114,12 +180,19 @@ class SimulatedDrive:
         self.node.add_write_callback(self._on_write)
         self.send = network.bus.send
         self.time_constant = time_constant
+        self.mode_switch_delay = mode_switch_delay
         self.position = float(position)       # counts, the servo's output
+        self.sampled = round(self.position)    # counts, the position of the last SYNC
         self.faults: set[str] = set()          # injected, see FAULTS
-        self.rpdo = _Pdo(_RPDO1)
-        self.tpdo = _Pdo(_TPDO1)
-        self._pending: tuple[int, int] | None = None    # RPDO1 to act on at the next SYNC
-        self._tpdo = frames.message(frames.TPDO1 + node_id, bytes(frames.PDO1_BYTES))
+        od = self.node.object_dictionary
+        self.pdos = tuple(_Pdo(p, node_id) for p in eds.pdos(od))
+        self._pdo_parameters = {}
+        for pdo in self.pdos:
+            self._pdo_parameters[pdo.pdo.communication] = pdo.write_communication
+            self._pdo_parameters[pdo.pdo.mapping] = pdo.write_mapping
+        modes = self._value(ds.SUPPORTED_DRIVE_MODES, 1 << ds.MODE_CYCLIC_SYNCHRONOUS_POSITION - 1)
+        self.supported_modes = {m for m in range(1, 33) if modes >> (m - 1) & 1}
+        self._pending: dict[tuple[int, int], int] = {}   # RPDO writes to act on at the next SYNC
         self._heartbeat = frames.message(frames.HEARTBEAT + node_id, b"\x00")
         self._reset(application=True)                         # power-on
 
@@ -141,8 +214,11 @@ class SimulatedDrive:
         if state == ds.NMT_INITIALISING:
             self.boot(application=command == ds.NMT_RESET_NODE)
         else:
-            self.nmt_state = state
-            self._heartbeat.data = frames.encode_heartbeat(state)
+            self._nmt(state)
+
+    def _nmt(self, state: int) -> None:
+        self.nmt_state = state
+        self._heartbeat.data = frames.encode_heartbeat(state)
 
     def beat(self, now: float) -> None:
         """Send the heartbeat due at self.next_heartbeat and schedule the next."""
@@ -152,25 +228,71 @@ class SimulatedDrive:
         if self.next_heartbeat <= now:               # fell behind: keep the period, not the phase
             self.next_heartbeat = now + self.heartbeat_period
 
+    def on_heartbeat_of(self, node_id: int, now: float) -> None:
+        """A heartbeat of another node: feeds its consumer, if this drive consumes it."""
+        consumer = self.consumers.get(node_id)
+        if consumer is not None:
+            consumer[1] = now + consumer[0]
+            self.next_deadline = min(d for _, d in self.consumers.values())
+
+    def check_consumers(self, now: float) -> None:
+        """Act on every consumed heartbeat overdue (once per loss)."""
+        for node_id, consumer in self.consumers.items():
+            if now > consumer[1]:
+                consumer[1] = math.inf
+                self._heartbeat_lost(node_id)
+        self.next_deadline = min((d for _, d in self.consumers.values()), default=math.inf)
+
+    def _heartbeat_lost(self, node_id: int) -> None:
+        logger.warning("drive %d: heartbeat of node %d lost (%s)", self.id, node_id, self.state)
+        reaction = self._value(ds.ABORT_CONNECTION_OPTION, ds.ABORT_CONNECTION_FAULT)
+        if reaction == ds.ABORT_CONNECTION_FAULT:
+            self.fault(ds.EMCY_HEARTBEAT)
+        else:
+            self._emcy(ds.EMCY_HEARTBEAT)
+            if reaction == ds.ABORT_CONNECTION_DISABLE_VOLTAGE and self.state in _POWERED:
+                self._enter('SWITCH ON DISABLED')
+            elif reaction == ds.ABORT_CONNECTION_QUICK_STOP and self.state == 'OPERATION ENABLED':
+                self._enter('QUICK STOP ACTIVE')
+        behaviour = self._value(ds.ERROR_BEHAVIOUR, ds.ERROR_BEHAVIOUR_PRE_OPERATIONAL)
+        if behaviour == ds.ERROR_BEHAVIOUR_PRE_OPERATIONAL and self.nmt_state == ds.NMT_OPERATIONAL:
+            self._nmt(ds.NMT_PRE_OPERATIONAL)
+        elif behaviour == ds.ERROR_BEHAVIOUR_STOPPED:
+            self._nmt(ds.NMT_STOPPED)
+
     # ------------------------------------------------------------ SDO, PDO, SYNC
     def on_sdo(self, msg: can.Message) -> None:
         if self.nmt_state != ds.NMT_STOPPED and 'silent' not in self.faults:
             self.node.sdo.on_request(msg.arbitration_id, msg.data, msg.timestamp)
 
     def on_rpdo(self, msg: can.Message) -> None:
-        if (self.nmt_state == ds.NMT_OPERATIONAL and self.rpdo.valid and self.rpdo.mapped
-                and len(msg.data) == frames.PDO1_BYTES and 'silent' not in self.faults):
-            self._pending = frames.decode_rpdo1(msg.data)
+        pdo = self.rpdo_by_cob_id.get(msg.arbitration_id)
+        if (pdo is None or self.nmt_state != ds.NMT_OPERATIONAL or len(msg.data) != pdo.layout.nbytes
+                or 'silent' in self.faults):
+            return
+        values = pdo.struct.unpack(msg.data)
+        if pdo.transmission_type <= ds.TRANSMISSION_SYNC_MAX:
+            for entry, value in zip(pdo.layout.entries, values):
+                self._pending[entry[:2]] = value
+        else:
+            for entry, value in zip(pdo.layout.entries, values):
+                self._act(entry[:2], value)
 
-    def on_sync(self) -> can.Message | None:
-        """Act on the last RPDO, move the servo one cycle; the TPDO1 to send, if any."""
+    def _act(self, key: tuple[int, int], value: int) -> None:
+        act = _RPDO_ACTS.get(key)
+        if act is not None:
+            act(self, value)
+
+    def on_sync(self) -> list[can.Message]:
+        """Act on the last RPDOs, move the servo one cycle; the TPDOs to send."""
         if self.nmt_state != ds.NMT_OPERATIONAL or 'silent' in self.faults:
-            return None
-        if self._pending is not None:
-            controlword, self.target = self._pending
-            self._pending = None
-            self._command(controlword)
-        sampled = round(self.position)
+            return []
+        if self._pending:
+            for key, act in _RPDO_ACTS.items():
+                if key in self._pending:
+                    act(self, self._pending[key])
+            self._pending.clear()
+        self.sampled = round(self.position)
         if self.state == 'OPERATION ENABLED' and self.mode == ds.MODE_CYCLIC_SYNCHRONOUS_POSITION:
             if abs(self.demand - self.position) > self.window:
                 self.following_error = True
@@ -179,10 +301,25 @@ class SimulatedDrive:
                 self.demand = self.target
                 if 'following_error' not in self.faults:
                     self.position += self.lag * (self.demand - self.position)
-        if not (self.tpdo.valid and self.tpdo.mapped):
-            return None
-        self._tpdo.data = frames.encode_tpdo1(self.statusword, sampled)
-        return self._tpdo
+        self._update_statusword()
+        due = []
+        for pdo in self.sync_tpdos:
+            pdo.syncs += 1
+            if pdo.syncs >= max(pdo.transmission_type, 1):
+                pdo.syncs = 0
+                pdo.message.data = pdo.struct.pack(*[self._pdo_value(e) for e in pdo.layout.entries])
+                due.append(pdo.message)
+        return due
+
+    def _pdo_value(self, entry: ds.Entry) -> int:
+        read = _PDO_READS.get(entry[:2]) or _READS.get(entry[:2])
+        return read(self) if read is not None else self._value(entry, 0)
+
+    def _pdos_changed(self) -> None:
+        active = [p for p in self.pdos if p.active]
+        self.rpdo_by_cob_id = {p.cob_id: p for p in active if p.pdo.receive}
+        self.sync_tpdos = [p for p in active if not p.pdo.receive
+                           and p.transmission_type <= ds.TRANSMISSION_SYNC_MAX]
 
     # ------------------------------------------------------------ CiA 402
     def _command(self, controlword: int) -> None:
@@ -221,6 +358,13 @@ class SimulatedDrive:
         if self.nmt_state in (ds.NMT_PRE_OPERATIONAL, ds.NMT_OPERATIONAL) and 'silent' not in self.faults:
             self.send(frames.message(frames.EMCY + self.id, frames.encode_emcy(code, self.error_register)))
 
+    @property
+    def mode(self) -> int:
+        """Modes of operation display: 0x6060's value once `mode_switch_delay` has passed."""
+        if self._mode_pending is not None and time.monotonic() >= self._mode_at:
+            self._mode, self._mode_pending = self._mode_pending, None
+        return self._mode
+
     def _update_statusword(self) -> None:
         csp = self.mode == ds.MODE_CYCLIC_SYNCHRONOUS_POSITION
         self.statusword = (ds.SW_STATES[self.state][1] | ds.SW_REMOTE
@@ -229,7 +373,10 @@ class SimulatedDrive:
                            | (ds.SW_CSP_FOLLOWING_ERROR if self.following_error else 0))
 
     # ------------------------------------------------------------ object dictionary
-    def _value(self, entry: ds.Entry):
+    def _value(self, entry: ds.Entry, missing=None):
+        """The entry's value (stored, else the file's); `missing` if the drive has no such object."""
+        if not eds.has(self.node.object_dictionary, entry):
+            return missing
         return self.node.object_dictionary.get_variable(entry.index, entry.subindex).decode_raw(
             self.node.get_data(entry.index, entry.subindex))
 
@@ -239,23 +386,44 @@ class SimulatedDrive:
         store = self.node.data_store
         for index in [i for i in store if application or i < 0x2000]:
             del store[index]
-        self._set_heartbeat(self._value(ds.PRODUCER_HEARTBEAT_TIME))
-        for pdo in (self.rpdo, self.tpdo):
-            pdo.valid = not self._value(pdo.spec.cob_id) & ds.PDO_INVALID
-            pdo.mapped = self._value(pdo.spec.mapped_objects)
+        self._set_heartbeat(self._value(ds.PRODUCER_HEARTBEAT_TIME, 0))
+        for pdo in self.pdos:
+            pdo.load(self)
+        self._pdos_changed()
+        self._load_consumers()
         if not application:
             return
         self.following_error = False
         self.error_code = self.error_register = 0
         self.controlword = 0
-        self.mode = self._value(ds.MODES_OF_OPERATION)
+        self._mode = self._value(ds.MODES_OF_OPERATION, 0)
+        self._mode_pending, self._mode_at = None, 0.0
         self.target = round(self.position)
-        self._set_window(self._value(ds.FOLLOWING_ERROR_WINDOW))
-        self._period = ds.period_of(self._value(ds.INTERPOLATION_PERIOD_VALUE),
-                                    self._value(ds.INTERPOLATION_PERIOD_INDEX))
+        self._set_window(self._value(ds.FOLLOWING_ERROR_WINDOW, ds.FOLLOWING_ERROR_WINDOW_OFF))
+        value = self._value(ds.INTERPOLATION_PERIOD_VALUE)
+        self._period = 0.001 if not value else ds.period_of(value, self._value(ds.INTERPOLATION_PERIOD_INDEX, -3))
         self._set_lag()
         self.state = 'NOT READY TO SWITCH ON'                 # transition 0
         self._enter(ds.AUTOMATIC[self.state])                 # transition 1
+
+    def _load_consumers(self) -> None:
+        """The heartbeat consumers of 0x1016: {node: [consumer time s, deadline]}."""
+        self.consumers: dict[int, list[float]] = {}
+        obj = self.node.object_dictionary.get(ds.CONSUMER_HEARTBEAT_TIME.index)
+        for sub in ([] if obj is None or not hasattr(obj, 'subindices') else obj.subindices):
+            if sub:
+                self._set_consumer(sub, self._value(ds.Entry(ds.CONSUMER_HEARTBEAT_TIME.index, sub, 32), 0))
+        self.next_deadline = math.inf
+
+    def _set_consumer(self, subindex: int, value: int) -> None:
+        node_id, ms = value >> 16 & 0x7F, value & 0xFFFF
+        self._consumer_slots = getattr(self, '_consumer_slots', {})
+        old = self._consumer_slots.pop(subindex, None)
+        if old is not None:
+            self.consumers.pop(old, None)
+        if node_id and ms:
+            self._consumer_slots[subindex] = node_id
+            self.consumers[node_id] = [ms / 1000.0, math.inf]      # armed by the first heartbeat
 
     def _on_read(self, index: int, subindex: int, od) -> int | None:
         read = _READS.get((index, subindex))
@@ -265,6 +433,10 @@ class SimulatedDrive:
         write = _WRITES.get((index, subindex))
         if write is not None:
             write(self, od.decode_raw(data))       # raises SdoAbortedError to refuse
+        elif index in self._pdo_parameters:
+            self._pdo_parameters[index](self, subindex, od.decode_raw(data))
+        elif index == ds.CONSUMER_HEARTBEAT_TIME.index and subindex:
+            self._set_consumer(subindex, od.decode_raw(data))
 
     def _set_heartbeat(self, ms: int) -> None:
         self.heartbeat_period = ms / 1000.0
@@ -277,9 +449,9 @@ class SimulatedDrive:
         self.target = value
 
     def _set_mode(self, value: int) -> None:
-        if value != ds.MODE_CYCLIC_SYNCHRONOUS_POSITION:
+        if value not in self.supported_modes:
             raise SdoAbortedError(ds.ABORT_VALUE_RANGE)
-        self.mode = value
+        self._mode_pending, self._mode_at = value, time.monotonic() + self.mode_switch_delay
         self._update_statusword()
 
     def _set_window(self, value: int) -> None:
@@ -288,54 +460,17 @@ class SimulatedDrive:
     def _set_period_value(self, value: int) -> None:
         if value == 0:
             raise SdoAbortedError(ds.ABORT_VALUE_RANGE)
-        self._period = ds.period_of(value, self._value(ds.INTERPOLATION_PERIOD_INDEX))
+        self._period = ds.period_of(value, self._value(ds.INTERPOLATION_PERIOD_INDEX, -3))
         self._set_lag()
 
     def _set_period_index(self, value: int) -> None:
         if not -6 <= value <= 0:
             raise SdoAbortedError(ds.ABORT_VALUE_RANGE)
-        self._period = ds.period_of(self._value(ds.INTERPOLATION_PERIOD_VALUE), value)
+        self._period = ds.period_of(self._value(ds.INTERPOLATION_PERIOD_VALUE, 1), value)
         self._set_lag()
 
     def _set_lag(self) -> None:
         self.lag = 1.0 - math.exp(-self._period / self.time_constant)
-
-    def _set_cob_id(self, pdo: _Pdo, value: int) -> None:
-        """Only the pre-defined 11-bit COB-ID; bit 31 destroys or creates the PDO."""
-        can_id = value & ~(ds.PDO_INVALID | ds.PDO_NO_RTR)
-        if can_id != pdo.spec.cob_base + self.id:
-            raise SdoAbortedError(ds.ABORT_VALUE_RANGE)
-        pdo.valid = not value & ds.PDO_INVALID
-
-    def _set_transmission_type(self, pdo: _Pdo, value: int) -> None:
-        if not pdo.spec.supports_type(value):
-            raise SdoAbortedError(ds.ABORT_VALUE_RANGE)
-
-    def _set_mapping(self, pdo: _Pdo, subindex: int, value: int) -> None:
-        """CiA 301 7.5.2.36: change a mapping only with the PDO invalid and sub 0 at 0."""
-        mapping = pdo.spec.mapping
-        if pdo.valid:
-            raise SdoAbortedError(ds.ABORT_DEVICE_STATE)
-        if subindex == 0:
-            if value > len(mapping):
-                raise SdoAbortedError(ds.ABORT_PDO_LENGTH)
-            if value not in (0, len(mapping)):
-                raise SdoAbortedError(ds.ABORT_INCOMPATIBLE)
-            pdo.mapped = value
-        elif pdo.mapped != 0:
-            raise SdoAbortedError(ds.ABORT_DEVICE_STATE)
-        elif value != mapping[subindex - 1].mapping:
-            raise SdoAbortedError(ds.ABORT_CANNOT_MAP)
-
-
-def _pdo_writes(spec: _PdoSpec, pdo: Callable[[SimulatedDrive], _Pdo]) -> dict:
-    """The SDO writes of one PDO's communication and mapping parameters."""
-    writes = {spec.cob_id[:2]: lambda d, value: d._set_cob_id(pdo(d), value),
-              spec.transmission_type[:2]: lambda d, value: d._set_transmission_type(pdo(d), value)}
-    for sub in range(len(spec.mapping) + 1):
-        writes[spec.mapped_objects.index, sub] = (
-            lambda d, value, sub=sub: d._set_mapping(pdo(d), sub, value))
-    return writes
 
 
 #: Objects whose SDO read comes from the simulation, not from the stored value.
@@ -349,11 +484,13 @@ _READS: dict[tuple[int, int], Callable[[SimulatedDrive], int]] = {
     ds.TARGET_POSITION[:2]: lambda d: d.target,
     ds.FOLLOWING_ERROR_ACTUAL[:2]: lambda d: round(d.demand - d.position),
 }
+#: What a TPDO carries differently from an SDO read: the position sampled at the SYNC.
+_PDO_READS: dict[tuple[int, int], Callable[[SimulatedDrive], int]] = {
+    ds.POSITION_ACTUAL_VALUE[:2]: lambda d: d.sampled,
+}
 #: Objects whose SDO write the simulation acts on (or refuses, with an abort code).
 _WRITES: dict[tuple[int, int], Callable[[SimulatedDrive, int], None]] = {
     ds.PRODUCER_HEARTBEAT_TIME[:2]: SimulatedDrive._set_heartbeat,
-    **_pdo_writes(_RPDO1, lambda d: d.rpdo),
-    **_pdo_writes(_TPDO1, lambda d: d.tpdo),
     ds.CONTROLWORD[:2]: SimulatedDrive._set_controlword,
     ds.MODES_OF_OPERATION[:2]: SimulatedDrive._set_mode,
     ds.FOLLOWING_ERROR_WINDOW[:2]: SimulatedDrive._set_window,
@@ -361,6 +498,9 @@ _WRITES: dict[tuple[int, int], Callable[[SimulatedDrive, int], None]] = {
     ds.INTERPOLATION_PERIOD_VALUE[:2]: SimulatedDrive._set_period_value,
     ds.INTERPOLATION_PERIOD_INDEX[:2]: SimulatedDrive._set_period_index,
 }
+#: Objects an RPDO acts on, in the order they act (the target before the controlword).
+_RPDO_ACTS = {ds.TARGET_POSITION[:2]: SimulatedDrive._set_target,
+              ds.CONTROLWORD[:2]: SimulatedDrive._set_controlword}
 
 
 class SimulatedDrives:
@@ -373,18 +513,26 @@ class SimulatedDrives:
 
     def __init__(self, interface: str, channel: str, node_ids: Sequence[int], *,
                  positions: Sequence[int] | None = None, time_constant: float = 0.001,
-                 eds: str | Path = EDS_PATH, **bus_options):
-        """positions: each node's position actual value at power-on (counts, default 0)."""
+                 eds: str | Path | Sequence[str | Path] = EDS_PATH, mode_switch_delay: float = 0.0,
+                 power_on_fault: int | None = None, **bus_options):
+        """positions: each node's position actual value at power-on (counts, default 0);
+        eds: one file for all nodes or one per node; power_on_fault: an EMCY code to power
+        up in FAULT with (reset by a fault reset)."""
         if positions is not None and len(positions) != len(node_ids):
             raise ValueError(f"{len(positions)} positions for {len(node_ids)} nodes")
         if not time_constant > 0:
             raise ValueError(f"time constant must be > 0 s, got {time_constant!r}")
+        files = [eds] * len(node_ids) if isinstance(eds, (str, Path)) else list(eds)
+        if len(files) != len(node_ids):
+            raise ValueError(f"{len(files)} EDS files for {len(node_ids)} nodes")
         self.interface = interface
         self.channel = channel
         self.node_ids = tuple(node_ids)
         self.positions = tuple(positions) if positions is not None else (0,) * len(node_ids)
         self.time_constant = time_constant
-        self.eds = eds
+        self.eds = tuple(files)
+        self.mode_switch_delay = mode_switch_delay
+        self.power_on_fault = power_on_fault
         self.bus_options = bus_options
         self.drives: dict[int, SimulatedDrive] = {}
         self.failure: BaseException | None = None   # what stopped the serving thread
@@ -396,13 +544,14 @@ class SimulatedDrives:
     def start(self) -> SimulatedDrives:
         self._bus = can.Bus(interface=self.interface, channel=self.channel, **self.bus_options)
         network = canopen.Network(self._bus)            # for canopen's SDO server
-        self.drives = {n: SimulatedDrive(network, n, self.eds, p, self.time_constant)
-                       for n, p in zip(self.node_ids, self.positions)}
+        self.drives = {n: SimulatedDrive(network, n, f, p, self.time_constant, self.mode_switch_delay)
+                       for n, p, f in zip(self.node_ids, self.positions, self.eds)}
         self._dispatch = {frames.NMT: self._on_nmt, frames.SYNC: self._on_sync}
         for drive in self.drives.values():
-            self._dispatch[frames.RPDO1 + drive.id] = drive.on_rpdo
             self._dispatch[frames.SDO_REQUEST + drive.id] = drive.on_sdo
-            drive.boot()
+            drive.boot(application=False)               # power-on was the application reset
+            if self.power_on_fault is not None:
+                drive.fault(self.power_on_fault)
         self._stopping.clear()
         self._thread = threading.Thread(target=self._serve, name="sim-drives", daemon=True)
         self._thread.start()
@@ -449,25 +598,37 @@ class SimulatedDrives:
     def _on_sync(self, msg: can.Message) -> None:
         send = self._bus.send
         for drive in self.drives.values():
-            tpdo = drive.on_sync()
-            if tpdo is not None:
+            for tpdo in drive.on_sync():
                 send(tpdo)
+
+    def _on_other(self, msg: can.Message) -> None:
+        """An RPDO (at whatever COB-ID it was given) or another node's heartbeat."""
+        can_id = msg.arbitration_id
+        if frames.HEARTBEAT < can_id <= frames.HEARTBEAT + 0x7F and len(msg.data) == 1:
+            now = time.monotonic()
+            for drive in self.drives.values():
+                drive.on_heartbeat_of(can_id - frames.HEARTBEAT, now)
+        else:
+            for drive in self.drives.values():
+                if can_id in drive.rpdo_by_cob_id:
+                    drive.on_rpdo(msg)
 
     def _serve(self) -> None:
         recv, dispatch, drives = self._bus.recv, self._dispatch, tuple(self.drives.values())
+        other = self._on_other
         try:
             while not self._stopping.is_set():
-                wait = min(d.next_heartbeat for d in drives) - time.monotonic()
+                wait = min(min(d.next_heartbeat, d.next_deadline) for d in drives) - time.monotonic()
                 msg = recv(min(max(wait, 0.0), _IDLE_WAIT))
                 with self._lock:
-                    if msg is not None:
-                        handler = dispatch.get(msg.arbitration_id)
-                        if handler is not None and not msg.is_remote_frame:
-                            handler(msg)
+                    if msg is not None and not msg.is_remote_frame:
+                        dispatch.get(msg.arbitration_id, other)(msg)
                     now = time.monotonic()
                     for drive in drives:
                         if now >= drive.next_heartbeat:
                             drive.beat(now)
+                        if now > drive.next_deadline:
+                            drive.check_consumers(now)
         except Exception as exc:       # a bug or a dead bus: stop serving, visibly
             logger.exception("simulated drives stopped")
             self.failure = exc
@@ -475,13 +636,13 @@ class SimulatedDrives:
 
 def serve(interface: str, channel: str, node_ids: Sequence[int], *,
           positions: Sequence[int] | None = None, time_constant: float = 0.001,
-          eds: str | Path = EDS_PATH, **bus_options) -> int:
+          eds: str | Path | Sequence[str | Path] = EDS_PATH, **options) -> int:
     """Run simulated drives until SIGINT or SIGTERM; exit status 0, or 1 if they failed."""
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     drives = SimulatedDrives(interface, channel, node_ids, positions=positions,
-                             time_constant=time_constant, eds=eds, **bus_options)
+                             time_constant=time_constant, eds=eds, **options)
     try:
         drives.start()
         while not stop.wait(0.1) and drives.failure is None:

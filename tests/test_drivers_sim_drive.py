@@ -225,13 +225,13 @@ UNMAP_TPDO = DESTROY_TPDO + [(ds.TPDO1_MAPPED_OBJECTS, 0)]
 @pytest.mark.parametrize("before, entry, value, abort", [
     ([], ds.Entry(0x1A00, 1, 32), 0x60410010, 0x08000022),              # PDO still valid
     (DESTROY_TPDO, ds.Entry(0x1A00, 1, 32), 0x60410010, 0x08000022),    # sub 0 not 0
-    (UNMAP_TPDO, ds.Entry(0x1A00, 1, 32), 0x60640020, 0x06040041),      # not what it can map there
+    (UNMAP_TPDO, ds.Entry(0x1A00, 1, 32), 0x20000020, 0x06040041),      # an object it does not have
     (UNMAP_TPDO, ds.Entry(0x1A00, 2, 32), 0x60770010, 0x06040041),
-    (DESTROY_TPDO, ds.TPDO1_MAPPED_OBJECTS, 3, 0x06040042),             # longer than it can send
-    (DESTROY_TPDO, ds.TPDO1_MAPPED_OBJECTS, 1, 0x06040043),             # a mapping it cannot do
-    ([], ds.TPDO1_TRANSMISSION_TYPE, 254, 0x06090030),                  # event-driven: cannot
-    ([], ds.TPDO1_TRANSMISSION_TYPE, 2, 0x06090030),                    # every 2nd SYNC: cannot
-    ([], ds.RPDO1_TRANSMISSION_TYPE, 255, 0x06090030),
+    (UNMAP_TPDO, ds.Entry(0x1A00, 1, 32), 0x60640010, 0x06040041),      # with the wrong size
+    (DESTROY_TPDO, ds.TPDO1_MAPPED_OBJECTS, 3, 0x06040042),             # more entries than it has
+    ([], ds.TPDO1_TRANSMISSION_TYPE, 241, 0x06090030),                  # reserved types
+    ([], ds.TPDO1_TRANSMISSION_TYPE, 251, 0x06090030),
+    ([], ds.RPDO1_TRANSMISSION_TYPE, 245, 0x06090030),
     ([], ds.TPDO1_COB_ID, 0x00000190, 0x06090030),                      # another CAN-ID
     ([], ds.RPDO1_COB_ID, 0x20000201, 0x06090030),                      # 29-bit frame
     ([], ds.MODES_OF_OPERATION, 1, 0x06090030),                         # profile position
@@ -250,7 +250,7 @@ def test_refuses_with_the_cia301_abort_code_what_it_cannot_do(rig, before, entry
 def test_a_refused_write_changes_nothing(rig):
     rig.write(ds.TPDO1_COB_ID, 0x80000181)
     with pytest.raises(SdoAbortedError):
-        rig.write(ds.TPDO1_MAPPED_OBJECTS, 1)
+        rig.write(ds.TPDO1_MAPPED_OBJECTS, 3)
     assert rig.read(ds.TPDO1_MAPPED_OBJECTS) == 2
 
 
