@@ -44,12 +44,22 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from . import EDS_PATH
 from . import cia402 as ds
+from . import eds as edsfile
 from . import frames
 from .feedback import HEARTBEAT_TIMEOUT_PERIODS, Faults, Feedback
+from .pdo import PdoLayout, PdoLayoutError
 
 logger = logging.getLogger(__name__)
 
 _NOTIFIER_CYCLE = 0.02             # s: longest receive wait, so that close() is prompt
+MODE_SWITCH_TIMEOUT = 1.0          # s: longest 0x6061 may take to show CSP (canopen waits 0.5 s)
+NMT_RESETS = {'node': ds.NMT_RESET_NODE, 'communication': ds.NMT_RESET_COMMUNICATION, 'none': None}
+#: What the controller writes to 0x6007 (where the drive has it): a lost controller is a fault.
+ABORT_CONNECTION = ds.ABORT_CONNECTION_FAULT
+#: Objects a drive must have for the controller to run it in CSP.
+REQUIRED = (ds.CONTROLWORD, ds.STATUSWORD, ds.MODES_OF_OPERATION, ds.MODES_OF_OPERATION_DISPLAY,
+            ds.POSITION_ACTUAL_VALUE, ds.TARGET_POSITION, ds.RPDO1_COB_ID, ds.TPDO1_COB_ID,
+            ds.RPDO1_MAPPED_OBJECTS, ds.TPDO1_MAPPED_OBJECTS, ds.PRODUCER_HEARTBEAT_TIME)
 
 
 class DriveError(Exception):
@@ -87,12 +97,29 @@ def csp_configuration(node_id: int, cycle_time: float, heartbeat_period: float,
         writes += [(ds.Entry(mapping_index, n, 32), entry.mapping)
                    for n, entry in enumerate(mapping, start=1)]
         writes += [(count, len(mapping)), (cob_id, flags | can_id)]
-    writes += [(ds.MODES_OF_OPERATION, ds.MODE_CYCLIC_SYNCHRONOUS_POSITION),
-               (ds.INTERPOLATION_PERIOD_VALUE, period_value),
+        if mapping_index == ds.TPDO1_MAPPING_PARAMETER:      # before it is created again
+            writes[-2:-2] = [(ds.TPDO1_INHIBIT_TIME, 0), (ds.TPDO1_EVENT_TIMER, 0)]
+    writes += [(ds.INTERPOLATION_PERIOD_VALUE, period_value),
                (ds.INTERPOLATION_PERIOD_INDEX, period_index),
+               (ds.COMMUNICATION_CYCLE_PERIOD, round(cycle_time * 1e6)),
                (ds.FOLLOWING_ERROR_WINDOW, following_error_window),
                (ds.PRODUCER_HEARTBEAT_TIME, heartbeat_ms)]
     return tuple(writes)
+
+
+def watchdog_configuration(controller_node_id: int | None,
+                           consumer_time: float) -> tuple[tuple[ds.Entry, int], ...]:
+    """The SDO writes that make a drive stop by itself when the controller's heartbeat stops:
+    heartbeat consumer 1 (0x1016:1) for the controller, 0x6007 (fault) and 0x1029 (NMT
+    pre-operational) on a communication error."""
+    if controller_node_id is None:
+        return ()
+    ms = round(consumer_time * 1000)
+    if not 1 <= ms <= 0xFFFF:
+        raise ValueError(f"heartbeat consumer time must be 1..65535 ms, got {consumer_time!r} s")
+    return ((ds.CONSUMER_HEARTBEAT_TIME, controller_node_id << 16 | ms),
+            (ds.ABORT_CONNECTION_OPTION, ABORT_CONNECTION),
+            (ds.ERROR_BEHAVIOUR, ds.ERROR_BEHAVIOUR_PRE_OPERATIONAL))
 
 
 class Cia402Drive:
@@ -100,14 +127,24 @@ class Cia402Drive:
 
     def __init__(self, network: canopen.Network, node_id: int, *, cycle_time: float,
                  heartbeat_period: float, following_error_window: int,
-                 eds: str | Path = EDS_PATH, timeout: float = 1.0, boot_timeout: float = 5.0):
-        """following_error_window: counts (0x6065); timeout: for each state machine walk."""
+                 eds: str | Path = EDS_PATH, timeout: float = 1.0, boot_timeout: float = 5.0,
+                 mode_timeout: float = MODE_SWITCH_TIMEOUT, nmt_reset: str = 'communication',
+                 controller_node_id: int | None = None, consumer_time: float = 0.3):
+        """following_error_window: counts (0x6065); timeout: for each state machine walk;
+        nmt_reset: 'communication' (default), 'node' or 'none' (see `configure`);
+        controller_node_id: whose heartbeat the drive consumes, for consumer_time s."""
         self.id = node_id
-        self.configuration = csp_configuration(node_id, cycle_time, heartbeat_period,
-                                               following_error_window)
+        self.od = _load_eds(eds, node_id)
+        self.eds_name = Path(eds).name
+        self.nmt_reset = NMT_RESETS[nmt_reset]
+        writes = (csp_configuration(node_id, cycle_time, heartbeat_period, following_error_window)
+                  + watchdog_configuration(controller_node_id, consumer_time))
+        self.configuration = tuple((e, v) for e, v in writes if edsfile.has(self.od, e) or e in REQUIRED)
+        self.rpdo_layout, self.tpdo_layout = self._layouts()
         self.timeout = timeout
         self.boot_timeout = boot_timeout
-        self.node: canopen.RemoteNode = network.add_node(node_id, str(eds))
+        self.mode_timeout = mode_timeout
+        self.node: canopen.RemoteNode = network.add_node(node_id, self.od)
         self.known_state = 'UNKNOWN'        # last NMT or CiA 402 state seen, for errors
         self._booted = threading.Event()
         self.node.nmt.add_heartbeat_callback(self._on_heartbeat)
@@ -116,17 +153,47 @@ class Cia402Drive:
         if nmt_state == ds.NMT_INITIALISING:
             self._booted.set()
 
+    def _layouts(self) -> tuple[PdoLayout, PdoLayout]:
+        """Refuse, before anything is written, a drive whose EDS cannot do what CSP needs."""
+        missing = [e for e in REQUIRED if not edsfile.has(self.od, e)]
+        if missing:
+            raise DriveError(self.id, 'NOT CONFIGURED', f"its EDS {self.eds_name} has no " + ", ".join(
+                f"0x{e.index:04X}:{e.subindex}" for e in missing))
+        if not (edsfile.has(self.od, ds.INTERPOLATION_PERIOD_VALUE) or edsfile.has(self.od, ds.COMMUNICATION_CYCLE_PERIOD)):
+            raise DriveError(self.id, 'NOT CONFIGURED', f"its EDS {self.eds_name} has neither 0x60C2 "
+                             "(interpolation time period) nor 0x1006 (communication cycle period)")
+        if edsfile.has(self.od, ds.SUPPORTED_DRIVE_MODES):
+            self._check_modes(edsfile.value(self.od, ds.SUPPORTED_DRIVE_MODES), f"its EDS {self.eds_name}")
+        try:
+            return PdoLayout.of(self.od, ds.RPDO1_MAPPING), PdoLayout.of(self.od, ds.TPDO1_MAPPING)
+        except PdoLayoutError as exc:
+            raise DriveError(self.id, 'NOT CONFIGURED', f"its EDS {self.eds_name}: {exc}") from None
+
+    def _check_modes(self, modes: int, where: str) -> None:
+        if not modes >> (ds.MODE_CYCLIC_SYNCHRONOUS_POSITION - 1) & 1:
+            raise DriveError(self.id, self.known_state if where.startswith("0x") else 'NOT CONFIGURED',
+                             f"{where} says supported drive modes (0x6502) = 0x{modes:08X}: "
+                             "no Cyclic Synchronous Position (bit 7)")
+
+    def has(self, entry: ds.Entry) -> bool:
+        """Whether the drive has this object (by its EDS)."""
+        return edsfile.has(self.od, entry)
+
     # ------------------------------------------------------------ NMT
     def request_reset(self) -> None:
-        """NMT reset node; `wait_for_boot` then waits for its boot-up message."""
+        """The NMT reset the machine file asks for (none: enter pre-operational)."""
         self._booted.clear()
-        self.node.nmt.send_command(ds.NMT_RESET_NODE)
+        if self.nmt_reset is None:
+            self.enter_pre_operational()
+            self._booted.set()
+            return
+        self.node.nmt.send_command(self.nmt_reset)
         self.known_state = 'RESETTING'
 
     def wait_for_boot(self) -> None:
         if not self._booted.wait(self.boot_timeout):
             raise DriveError(self.id, self.known_state,
-                             f"no boot-up message within {self.boot_timeout:g} s of reset node")
+                             f"no boot-up message within {self.boot_timeout:g} s of the NMT reset")
         self.known_state = 'PRE-OPERATIONAL'
 
     def start(self) -> None:
@@ -156,20 +223,39 @@ class Cia402Drive:
                              f"refused: {exc}") from exc
 
     def configure(self) -> None:
-        """Check that the node is a CSP servo, then write `csp_configuration` (pre-operational)."""
+        """Check that the node is a CSP servo, then configure it (NMT pre-operational).
+
+        Reads first (device type, 0x6502), writing nothing to a drive that cannot do
+        CSP; then: every PDO besides RPDO1 and TPDO1 disabled (COB-ID bit 31), RPDO1 and
+        TPDO1 mapped (`csp_configuration`), the heartbeat watchdogs
+        (`watchdog_configuration`), each write only where the drive has the object;
+        then 0x6060 = CSP, and 0x6061 polled until it shows CSP or `mode_timeout`.
+        """
         device_type = self.read(ds.DEVICE_TYPE)
         if device_type & 0xFFFF != ds.DEVICE_PROFILE_DRIVES:
             raise DriveError(self.id, self.known_state,
                              f"device type 0x{device_type:08X} is not a CiA 402 drive")
-        if not self.read(ds.SUPPORTED_DRIVE_MODES) >> (ds.MODE_CYCLIC_SYNCHRONOUS_POSITION - 1) & 1:
-            raise DriveError(self.id, self.known_state, "does not support Cyclic Synchronous Position")
+        self._check_modes(self.read(ds.SUPPORTED_DRIVE_MODES), "0x6502 read from the drive")
         logger.info("drive %d: vendor 0x%08X product 0x%08X", self.id,
-                    self.read(ds.VENDOR_ID), self.read(ds.PRODUCT_CODE))
+                    self.read(ds.VENDOR_ID) if self.has(ds.VENDOR_ID) else 0,
+                    self.read(ds.PRODUCT_CODE) if self.has(ds.PRODUCT_CODE) else 0)
+        for pdo in edsfile.pdos(self.od):
+            if pdo.number == 1:
+                continue
+            cob_id = pdo.entry(ds.PDO_COB_ID, 32)
+            value = self.read(cob_id)
+            if not value & ds.PDO_INVALID:
+                self.write(cob_id, value | ds.PDO_INVALID)
+                logger.info("drive %d: %s disabled", self.id, pdo.name)
         for entry, value in self.configuration:
             self.write(entry, value)
-        mode = self.read(ds.MODES_OF_OPERATION_DISPLAY)
-        if mode != ds.MODE_CYCLIC_SYNCHRONOUS_POSITION:
-            raise DriveError(self.id, self.known_state, f"modes of operation display is {mode}, not CSP")
+        self.write(ds.MODES_OF_OPERATION, ds.MODE_CYCLIC_SYNCHRONOUS_POSITION)
+        deadline = time.monotonic() + self.mode_timeout
+        while (mode := self.read(ds.MODES_OF_OPERATION_DISPLAY)) != ds.MODE_CYCLIC_SYNCHRONOUS_POSITION:
+            if time.monotonic() > deadline:
+                raise DriveError(self.id, self.known_state, f"modes of operation display (0x6061) is "
+                                 f"{mode}, not CSP, {self.mode_timeout:g} s after 0x6060 = 8")
+            time.sleep(0.002)
 
     def position(self) -> int:
         """Position actual value (0x6064), counts."""
@@ -203,18 +289,33 @@ class Cia402Drive:
         commanded = None
         while (state := self.state()) != target:
             if time.monotonic() > deadline:
-                detail = f", error code 0x{self.read(ds.ERROR_CODE):04X}" if state == 'FAULT' else ""
+                detail = f", error code 0x{self._error_code():04X}" if state == 'FAULT' and self.has(ds.ERROR_CODE) else ""
                 raise DriveError(self.id, state,
                                  f"did not reach {target} within {self.timeout:g} s{detail}")
             if state == commanded:               # written already: the drive is on its way
                 time.sleep(0.001)
                 continue
             if state == 'FAULT':
-                logger.warning("drive %d: resetting FAULT, error code 0x%04X", self.id,
-                               self.read(ds.ERROR_CODE))
+                logger.warning("drive %d: resetting FAULT%s", self.id,
+                               f", error code 0x{self._error_code():04X}" if self.has(ds.ERROR_CODE) else "")
             for controlword in path.get(state, ()):
                 self.write(ds.CONTROLWORD, controlword)
             commanded = state
+
+
+    def _error_code(self) -> int:
+        """0x603F, or 0 if the drive will not tell (the reset goes ahead all the same)."""
+        try:
+            return self.read(ds.ERROR_CODE)
+        except DriveError:
+            return 0
+
+
+def _load_eds(path: str | Path, node_id: int) -> canopen.ObjectDictionary:
+    try:
+        return edsfile.load(path, node_id)
+    except edsfile.EdsError as exc:
+        raise DriveError(node_id, 'NOT CONFIGURED', str(exc)) from None
 
 
 class DriveGroup:
@@ -227,21 +328,42 @@ class DriveGroup:
 
     def __init__(self, bus: can.BusABC, node_ids: Sequence[int], *, cycle_time: float,
                  heartbeat_period: float, following_error_windows: Sequence[int],
-                 eds: str | Path = EDS_PATH, timeout: float = 1.0, boot_timeout: float = 5.0):
-        """following_error_windows: counts, one per node (0x6065)."""
+                 eds: str | Path | Sequence[str | Path] = EDS_PATH, timeout: float = 1.0,
+                 boot_timeout: float = 5.0, mode_timeout: float = MODE_SWITCH_TIMEOUT,
+                 nmt_reset: str = 'communication', controller_node_id: int | None = None,
+                 controller_heartbeat_period: float = 0.1):
+        """following_error_windows: counts, one per node (0x6065); eds: one file for all
+        drives or one per drive; controller_node_id: the id the controller's heartbeat
+        (every controller_heartbeat_period s) goes out with, which each drive consumes
+        with a consumer time of HEARTBEAT_TIMEOUT_PERIODS periods (None: no watchdog)."""
         if len(following_error_windows) != len(node_ids):
             raise ValueError(f"{len(following_error_windows)} following error windows "
                              f"for {len(node_ids)} drives")
+        files = [eds] * len(node_ids) if isinstance(eds, (str, Path)) else list(eds)
+        if len(files) != len(node_ids):
+            raise ValueError(f"{len(files)} EDS files for {len(node_ids)} drives")
         self.bus = bus
         self.node_ids = tuple(node_ids)
+        self.cycle_time = cycle_time
+        self.heartbeat_period = heartbeat_period
+        self.controller_node_id = controller_node_id
+        self.controller_heartbeat_period = controller_heartbeat_period
         self.network = canopen.Network(bus)
         self.network.NOTIFIER_CYCLE = _NOTIFIER_CYCLE
         self.drives = tuple(
             Cia402Drive(self.network, node_id, cycle_time=cycle_time, heartbeat_period=heartbeat_period,
-                        following_error_window=window, eds=eds, timeout=timeout,
-                        boot_timeout=boot_timeout)
-            for node_id, window in zip(self.node_ids, following_error_windows))
-        self.feedback = Feedback(self.node_ids)
+                        following_error_window=window, eds=path, timeout=timeout,
+                        boot_timeout=boot_timeout, mode_timeout=mode_timeout, nmt_reset=nmt_reset,
+                        controller_node_id=controller_node_id,
+                        consumer_time=HEARTBEAT_TIMEOUT_PERIODS * controller_heartbeat_period)
+            for node_id, window, path in zip(self.node_ids, following_error_windows, files))
+        self.rpdo_layout, self.tpdo_layout = self.drives[0].rpdo_layout, self.drives[0].tpdo_layout
+        for drive in self.drives:
+            if drive.rpdo_layout != self.rpdo_layout or drive.tpdo_layout.dtype != self.tpdo_layout.dtype:
+                raise DriveError(drive.id, 'NOT CONFIGURED', "its EDS types the CSP objects differently "
+                                 f"from drive {self.drives[0].id}'s")
+        self._heartbeat: canopen.network.PeriodicMessageTask | None = None
+        self.feedback = Feedback(self.node_ids, self.tpdo_layout)
         self.faults = Faults(self.node_ids, HEARTBEAT_TIMEOUT_PERIODS * heartbeat_period)
         self.sync = frames.sync_message()
         for drive in self.drives:
@@ -249,12 +371,28 @@ class DriveGroup:
             drive.node.nmt.add_heartbeat_callback(lambda state, n=drive.id: self.faults.on_heartbeat(n, state))
         self.network.listeners.append(self.feedback)
 
+    def frames_per_cycle(self) -> tuple:
+        """Every frame this configuration puts on the bus, per cycle (see `busload.csp_frames`)."""
+        from .busload import csp_frames
+        return csp_frames(len(self.drives), self.cycle_time, drive_heartbeat_period=self.heartbeat_period,
+                          controller_heartbeat_period=(self.controller_heartbeat_period
+                                                       if self.controller_node_id is not None else None),
+                          rpdo_bytes=self.rpdo_layout.nbytes, tpdo_bytes=self.tpdo_layout.nbytes)
+
     def open(self) -> DriveGroup:
+        """Start receiving and, with a controller node id, producing the controller's heartbeat."""
         self.network.connect()          # only starts the notifier: the bus is already open
+        if self.controller_node_id is not None:
+            self._heartbeat = self.network.send_periodic(
+                frames.HEARTBEAT + self.controller_node_id, frames.encode_heartbeat(ds.NMT_OPERATIONAL),
+                self.controller_heartbeat_period)
         return self
 
     def close(self) -> None:
-        """Stop receiving; the bus is left open, for its owner to shut down."""
+        """Stop the heartbeat and receiving; the bus is left open, for its owner to shut down."""
+        if self._heartbeat is not None:
+            self._heartbeat.stop()
+            self._heartbeat = None
         if self.network.notifier is not None:
             self.network.notifier.stop()
             self.network.notifier = None
@@ -266,7 +404,7 @@ class DriveGroup:
         self.close()
 
     def configure(self) -> np.ndarray:
-        """Reset and configure every drive for CSP; their actual positions (counts), by SDO.
+        """NMT-reset (as asked) and configure every drive for CSP; their actual positions (counts).
 
         Nothing is enabled yet: the caller validates its whole job from these positions
         before `enable`. On failure the drives are left disabled and the DriveError raised.
@@ -322,7 +460,7 @@ class DriveGroup:
         targets = np.asarray(target_positions)
         if targets.ndim != 2 or targets.shape[1] != len(self.drives):
             raise ValueError(f"target positions must be (cycles, {len(self.drives)}), got {targets.shape}")
-        return tuple(frames.Rpdo1Stream(node_id, targets[:, i], controlword)
+        return tuple(frames.Rpdo1Stream(node_id, targets[:, i], controlword, self.rpdo_layout)
                      for i, node_id in enumerate(self.node_ids))
 
     def _each(self, *steps, quiet: bool = False) -> None:

@@ -42,14 +42,14 @@ def sdo_download(frame: tuple[int, bytes], node: int, index: int) -> int | None:
 
 
 def check_startup_sequence(frames, node: int) -> None:
-    """NMT reset, boot-up, CSP configured by SDO, NMT start, 402 enable, then RPDOs and SYNC."""
+    """NMT reset communication, boot-up, CSP configured by SDO, NMT start, 402 enable, then RPDOs and SYNC."""
     def first(predicate, after: int = -1) -> int:
         for i in range(after + 1, len(frames)):
             if predicate(frames[i]):
                 return i
         raise AssertionError(f"drive {node}: expected frame not found after frame {after}")
 
-    reset = first(lambda f: f == (NMT, bytes([0x81, node])))
+    reset = first(lambda f: f == (NMT, bytes([0x82, node])))          # reset communication
     boot = first(lambda f: f == (BOOT + node, b"\x00"), reset)
     mode = first(lambda f: sdo_download(f, node, 0x6060) == 8, boot)
     period = first(lambda f: sdo_download(f, node, 0x60C2) is not None, boot)

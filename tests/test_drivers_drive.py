@@ -111,7 +111,7 @@ def test_bring_up_cycles_and_bring_down_follow_the_cia402_start_up_sequence(mach
     seen = machine.frames()
 
     for i, node in enumerate(NODES):
-        reset = position_of(seen, (frames.NMT, bytes([0x81, node])))
+        reset = position_of(seen, (frames.NMT, bytes([0x82, node])))     # reset communication
         boot_up = position_of(seen, (frames.HEARTBEAT + node, b"\x00"), after=reset)
         start = position_of(seen, (frames.NMT, bytes([0x01, node])))
         pre_operational = position_of(seen, (frames.NMT, bytes([0x80, node])))
@@ -121,8 +121,10 @@ def test_bring_up_cycles_and_bring_down_follow_the_cia402_start_up_sequence(mach
             (0x1400, 1, 0x80000200 + node), (0x1400, 2, 1), (0x1600, 0, 0),          # RPDO1 remap
             (0x1600, 1, 0x60400010), (0x1600, 2, 0x607A0020), (0x1600, 0, 2), (0x1400, 1, 0x200 + node),
             (0x1800, 1, 0xC0000180 + node), (0x1800, 2, 1), (0x1A00, 0, 0),          # TPDO1 remap
-            (0x1A00, 1, 0x60410010), (0x1A00, 2, 0x60640020), (0x1A00, 0, 2), (0x1800, 1, 0x40000180 + node),
-            (0x6060, 0, 8), (0x60C2, 1, 1), (0x60C2, 2, 0xFD), (0x6065, 0, WINDOW), (0x1017, 0, 50),
+            (0x1A00, 1, 0x60410010), (0x1A00, 2, 0x60640020), (0x1800, 3, 0), (0x1800, 5, 0),
+            (0x1A00, 0, 2), (0x1800, 1, 0x40000180 + node),
+            (0x60C2, 1, 1), (0x60C2, 2, 0xFD), (0x1006, 0, 1000), (0x6065, 0, WINDOW), (0x1017, 0, 50),
+            (0x6060, 0, 8),
             (0x607A, 0, target),                                                       # hold the actual position
             (0x6040, 0, 0x06), (0x6040, 0, 0x07), (0x6040, 0, 0x0F),                   # to OPERATION ENABLED
             (0x6040, 0, 0x00)]                                                         # bring-down
