@@ -36,7 +36,9 @@ read by `eds.load`) and behaves as that drive does out of the box:
 Faults can be injected (`SimulatedDrives.inject`) until `recover`: 'following_error'
 (the servo stalls: the actual position stops moving), 'drive_fault' (FAULT at once with
 EMCY 0x2310, and again after each fault reset or reset node while the cause persists),
-'lost_heartbeat' (no more heartbeats, PDOs still answered), 'silent' (answers nothing).
+'lost_heartbeat' (no more heartbeats, PDOs still answered), 'silent' (answers nothing),
+'lost_emcy' (its EMCY frames never reach the bus, as when one is lost or 0x1014 is off:
+the controller must find a fault from the statusword alone).
 
 What the simulation leaves out: bus timing (frames take no time, as on python-can's
 virtual bus, which does not implement rate limiting or ID arbitration); time between
@@ -77,7 +79,7 @@ from .pdo import PdoLayout, PdoLayoutError
 
 logger = logging.getLogger(__name__)
 
-FAULTS = ('following_error', 'drive_fault', 'lost_heartbeat', 'silent')
+FAULTS = ('following_error', 'drive_fault', 'lost_heartbeat', 'silent', 'lost_emcy')
 INJECTED_FAULT_CODE = ds.EMCY_CONTINUOUS_OVERCURRENT     # the EMCY of 'drive_fault'
 _POWERED = ('SWITCHED ON', 'OPERATION ENABLED', 'QUICK STOP ACTIVE')
 _IDLE_WAIT = 0.02     # s: longest the serving thread blocks, so that stop() is prompt
@@ -355,7 +357,8 @@ class SimulatedDrive:
         self._enter(ds.AUTOMATIC[ds.FAULT_REACTION])
 
     def _emcy(self, code: int) -> None:
-        if self.nmt_state in (ds.NMT_PRE_OPERATIONAL, ds.NMT_OPERATIONAL) and 'silent' not in self.faults:
+        if (self.nmt_state in (ds.NMT_PRE_OPERATIONAL, ds.NMT_OPERATIONAL)
+                and not self.faults & {'silent', 'lost_emcy'}):
             self.send(frames.message(frames.EMCY + self.id, frames.encode_emcy(code, self.error_register)))
 
     @property

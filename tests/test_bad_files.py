@@ -21,6 +21,10 @@ def line_of(text: str, needle: str) -> int:
 
 # (name, job text, machine text or None, file that is wrong, needle for the line or None, key, message regex)
 MACHINE_CASES = [
+    ("home outside the travel", {"home:": "home: [0.0, 1.6, 0.75]"}, "home:", "home",
+     r"slider_a at 1.6 m is outside 0..1.5 m"),
+    ("feedback timeout of zero cycles", {"feedback_timeout_cycles:": "feedback_timeout_cycles: 0"},
+     "feedback_timeout_cycles:", "bus.feedback_timeout_cycles", r"must be >= 1, got 0"),
     ("link length negative", {"link_lengths": "link_lengths: [-1.0, 1.0]"}, "link_lengths",
      "geometry.link_lengths", r"item 1 must be > 0 m, got -1"),
     ("link lengths a string", {"link_lengths": "link_lengths: one metre"}, "link_lengths",

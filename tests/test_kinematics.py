@@ -2,6 +2,8 @@
 
 import math
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -186,3 +188,24 @@ def test_unreachable_points_give_nan_joints():
     g = _orthoglide()
     rho = kin.inverse(g, np.array([[5.0, 5.0]]), np.array([0.0]))
     assert np.isnan(rho[0, 1]) and np.isnan(rho[0, 2])
+
+
+@pytest.mark.parametrize("mode", [(1, 1), (1, -1), (-1, 1), (-1, -1)])
+def test_singularity_distances_are_unsigned_sines_and_cosines_in_every_working_mode(mode):
+    """parallel = |sin| of the angle between the links, serial = min |cos| link-slider, whatever the sign of det A_m."""
+    g = dataclasses.replace(_orthoglide(), working_mode=mode)
+    rng = np.random.default_rng(11)
+    r_c = rng.uniform([-0.5, 0.0], [1.5, 2.0], (4000, 2))
+    rho = kin.inverse(g, r_c, rng.uniform(-1, 1, 4000))
+    ok = np.all(np.isfinite(rho), axis=1)
+    r_c, rho = r_c[ok], rho[ok]
+    c = kin.tool_in_fixed_frame(g, r_c, rho[:, 0])
+    a = g.slider_a_origin + rho[:, 1:2] * g.slider_a_axis
+    b = g.slider_b_origin + rho[:, 2:3] * g.slider_b_axis
+    e_a, e_b = (c - a) / g.link_a, (c - b) / g.link_b
+    cross = e_a[:, 0] * e_b[:, 1] - e_a[:, 1] * e_b[:, 0]
+    assert (cross < 0).sum() > 100 and (cross > 0).sum() > 100      # both signs of det A_m occur
+    parallel, serial = kin.singularity_distances(g, r_c, rho)
+    np.testing.assert_allclose(parallel, np.abs(cross), atol=1e-12)
+    np.testing.assert_allclose(serial, np.minimum(np.abs(e_a @ g.slider_a_axis), np.abs(e_b @ g.slider_b_axis)),
+                               atol=1e-12)

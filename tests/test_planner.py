@@ -201,3 +201,20 @@ def test_optimal_with_an_initial_table_position_is_refused_for_that_reason(job_f
         plan = plan_job(job, strategy)
         assert plan.rho[0, 0] == pytest.approx(0.5, abs=1e-9)
         assert np.abs(np.diff(plan.rho[:, 0])).max() <= table.max_velocity * job.machine.motion.cycle_time
+
+
+def test_global_control_points_keep_the_table_limits_exactly(job_files):
+    """The convex-hull bounds: |first differences| <= v dt and |second differences| <= a dt^2 of the
+    control points, with a table slow enough (0.3 m/s, 0.2 m/s^2) that the schedule uses both limits."""
+    machine = machine_text(**{"table:    {min": "table:    {min: -1.0, max: 1.0, max_velocity: 0.3, "
+                                                 "max_acceleration: 0.2, max_jerk: 100.0}"})
+    job = load_job(job_files(PAPER_JOB_TEXT, machine))
+    law = build_time_law(job.path, job.path_limits)
+    start = float(redundancy.per_point_optimum(job.machine, job.path.point(np.zeros(1)))[0])
+    spline = redundancy.global_schedule(job.machine, lambda t: job.path.point(law.sample(t)[0]), law.duration, start)
+    table, dt = job.machine.joints[0], spline.interval
+    first, second = np.diff(spline.control), np.diff(spline.control, n=2)
+    assert np.abs(first).max() <= table.max_velocity * dt * (1 + 1e-12)
+    assert np.abs(second).max() <= table.max_acceleration * dt * dt * (1 + 1e-12)
+    assert np.abs(second).max() > 0.9 * table.max_acceleration * dt * dt     # both limits are used, not avoided
+    assert np.abs(first).max() > 0.9 * table.max_velocity * dt

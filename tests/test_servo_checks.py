@@ -1,0 +1,117 @@
+"""Each of the servo loop's own checks, proven alone with the other safeguards out of the way.
+
+The loop runs as in a job (ServoLoop with a DriveGroup on python-can's virtual bus and
+simulated drives), streaming a ramp; a fault is injected into ONE drive while the others
+stay healthy, in a way that only the check under test can see: the drive's EMCY lost for
+the statusword check, the drive's own following-error window set far wider than the
+loop's for the following-error check. Each test names the check that must fire and the
+drive it must name, so that a check weakened to fire only when every drive is bad
+(np.any -> np.all) or when every axis is off fails here.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from orthoglide.drivers.drive import DriveGroup
+from orthoglide.drivers.sim_drive import SimulatedDrives
+from orthoglide.servo.loop import AxisChecks, Outcome, ServoLoop, StopRequest
+from orthoglide.servo.state import CycleRecords
+
+NODES = (1, 2, 3)
+START = (1_000, 200_000, 300_000)
+COUNTS_PER_METER = 1e6                       # 1 um per count
+LOOP_LIMIT = 0.5e-3                          # m: the loop's following-error limit, 500 counts
+DRIVE_WINDOW = 1_000_000                     # counts: the drives' own window (1 m), out of the way
+CYCLES = 3000
+SLOPE = 20                                   # counts per cycle: 20 mm/s
+
+
+@pytest.fixture
+def rig():
+    channel = f"checks-{uuid.uuid4().hex}"
+    sims = SimulatedDrives("virtual", channel, NODES, positions=START).start()
+    bus = can.Bus(interface="virtual", channel=channel)
+    group = DriveGroup(bus, NODES, cycle_time=0.001, heartbeat_period=0.05,
+                       following_error_windows=[DRIVE_WINDOW] * 3, timeout=0.5, boot_timeout=0.5).open()
+    counts = group.bring_up()
+    yield sims, group, counts
+    for node in NODES:
+        sims.recover(node)                   # the injected causes go, so that every drive comes down
+    try:
+        group.bring_down()
+    finally:
+        group.close()
+        bus.shutdown()
+        sims.stop()
+
+
+def run_loop(group, counts, action=None, at=300, timeout=100):
+    """Stream a ramp on every axis; `action()` once `at` cycles are published."""
+    targets = (np.asarray(counts, np.int64)[None, :] + SLOPE * np.arange(CYCLES)[:, None]).astype(np.int32)
+    records = CycleRecords(CYCLES + 100)
+    checks = AxisChecks(("table", "slider_a", "slider_b"), np.full(3, COUNTS_PER_METER), np.full(3, LOOP_LIMIT), timeout)
+    loop = ServoLoop(group, targets, 0.001, checks, records, StopRequest(), lambda row: targets[row:row + 1])
+
+    def watch():
+        while records.done < at:
+            time.sleep(0.001)
+        action()
+
+    watcher = threading.Thread(target=watch, daemon=True) if action else None
+    if watcher:
+        watcher.start()
+    result = loop.run()
+    if watcher:
+        watcher.join(5)
+    return result, records
+
+
+def test_a_healthy_ramp_runs_to_its_end(rig):
+    sims, group, counts = rig
+    result, records = run_loop(group, counts)
+    assert result.outcome is Outcome.COMPLETED and result.cycles == CYCLES
+    assert np.all(result.worst_following_error < LOOP_LIMIT)
+
+
+def test_a_fault_statusword_of_one_drive_stops_the_loop_without_its_emcy(rig):
+    sims, group, counts = rig
+    sims.inject(2, 'lost_emcy')
+
+    def fault():
+        sims.inject(2, 'drive_fault')
+    result, records = run_loop(group, counts, fault)
+    assert result.outcome is Outcome.FAULT
+    assert result.reason.startswith("drive 2: statusword 0x") and result.reason.endswith("says FAULT"), result.reason
+    assert not group.faults.log                          # no EMCY: the statusword alone told it
+    assert result.stop_cycle < 300 + 50                  # within a few cycles of the fault
+
+
+def test_a_following_error_of_one_axis_stops_the_loop_before_the_drive_notices(rig):
+    sims, group, counts = rig
+
+    def stall():
+        sims.inject(3, 'following_error')                # slider_b's servo stops moving
+    result, records = run_loop(group, counts, stall)
+    assert result.outcome is Outcome.FAULT
+    assert result.reason.startswith("drive 3 (slider_b): following error"), result.reason
+    # the loop's limit is 500 counts at 20 counts per cycle: about 25 cycles after the stall
+    assert 300 + 20 <= result.stop_cycle < 300 + 60
+    assert not group.faults.log                          # the drive's own (1 m) window never tripped
+
+
+def test_missing_feedback_of_one_drive_stops_the_loop_after_the_timeout(rig):
+    sims, group, counts = rig
+
+    def silence():
+        sims.inject(1, 'silent')
+    result, records = run_loop(group, counts, silence, timeout=50)
+    assert result.outcome is Outcome.FAULT
+    assert result.reason.startswith("drive 1: no feedback for"), result.reason
+    assert 300 + 50 <= result.stop_cycle < 300 + 80

@@ -1,0 +1,84 @@
+"""The stream's validation and the stop, each safeguard proven on its own.
+
+Every test breaks one thing the validation, the follower or the stop must catch, with
+nothing else wrong, and checks that it is caught by that safeguard (its own message),
+not by a later one.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from orthoglide.config.job import load_job
+from orthoglide.plan.planner import plan_job
+from orthoglide.run.checks import slowed_stream
+from orthoglide.stream import setpoints as sp
+from orthoglide.stream.stop import controlled_stop
+from orthoglide.stream.validate import decode, encode, validate
+
+from conftest import PAPER_JOB
+
+
+@pytest.fixture(scope="module")
+def job():
+    return load_job(PAPER_JOB)
+
+
+@pytest.fixture(scope="module")
+def stream(job):
+    return slowed_stream(job, job.machine.home, plan_job(job))
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("side", ["min", "max"])
+def test_validation_refuses_a_setpoint_past_either_end_of_each_joints_travel(job, stream, axis, side):
+    bad = stream.position.copy()
+    joint = job.machine.joints[axis]
+    bad[4000:4003, axis] = joint.min - 1e-7 if side == "min" else joint.max + 1e-7
+    with pytest.raises(sp.SetpointError, match=rf"cycle 4000\), {joint.name}: position .* m is outside"):
+        validate(dataclasses.replace(stream, position=bad), job.machine)
+
+
+def test_encoding_refuses_a_target_outside_the_travel_whatever_produced_it(job):
+    position = np.array([[0.0, 0.75, 0.75], [0.0, -1e-9, 0.75]])
+    with pytest.raises(sp.SetpointError, match=r"refusing to send slider_a = -1e-09 m \(cycle 1\)"):
+        encode(job.machine, position)
+    np.testing.assert_array_equal(decode(job.machine, encode(job.machine, position[:1])), position[:1])
+
+
+def test_validation_checks_the_encoded_targets_against_the_path(job, stream):
+    """A scale too coarse for the path tolerance passes as floats and is refused as counts.
+
+    (The machine file refuses such a scale when it is read; the machine is built past that
+    check here, so that the validation's own check of the counts is what is tested.)
+    """
+    validate(stream, job.machine)
+    coarse = dataclasses.replace(job.machine, drives=tuple(dataclasses.replace(d, counts_per_meter=2e4)
+                                                           for d in job.machine.drives))
+    with pytest.raises(sp.SetpointError, match="path deviation"):
+        validate(stream, coarse)
+
+
+def test_a_segment_that_ruckig_would_stretch_is_detected(job):
+    """A held table that steps 1 mm between two waypoints (at rest at both) needs far more than 5 ms: Stretched."""
+    plan = plan_job(job, "fixed")
+    rho = plan.rho.copy()
+    rho[2003:, 0] += 1e-3                   # between the waypoints of cycles 2000 and 2005
+    with pytest.raises(sp.Stretched, match=r"stretched from 0.0050 to"):
+        sp.follow(dataclasses.replace(plan, rho=rho), job.machine)
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("direction", [-1.0, 1.0])
+def test_the_stop_ramp_never_leaves_the_travel(job, axis, direction):
+    """Moving at full speed 1 mm from a limit, towards it: the ramp needs more room and is held at the limit."""
+    machine = job.machine
+    position = (machine.lower + machine.upper) / 2
+    position[axis] = (machine.upper if direction > 0 else machine.lower)[axis] - direction * 1e-3
+    velocity = np.zeros(3)
+    velocity[axis] = direction * machine.max_velocity[axis]
+    ramp = controlled_stop(machine, position, velocity, np.zeros(3))
+    assert np.all(ramp >= machine.lower) and np.all(ramp <= machine.upper)
+    limit = (machine.upper if direction > 0 else machine.lower)[axis]
+    assert ramp[-1, axis] == limit                       # it did reach the limit: the clamp was needed
