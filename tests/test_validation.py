@@ -82,3 +82,30 @@ def test_the_stop_ramp_never_leaves_the_travel(job, axis, direction):
     assert np.all(ramp >= machine.lower) and np.all(ramp <= machine.upper)
     limit = (machine.upper if direction > 0 else machine.lower)[axis]
     assert ramp[-1, axis] == limit                       # it did reach the limit: the clamp was needed
+
+
+def test_the_travel_is_inclusive_and_a_count_past_it_is_refused(job):
+    machine = job.machine
+    ends = np.array([machine.lower, machine.upper])
+    np.testing.assert_allclose(decode(machine, encode(machine, ends)), ends, atol=1e-8)
+    for row in ends:
+        for axis in range(3):
+            past = row.copy()
+            past[axis] += 1e-9 if row[axis] == machine.upper[axis] else -1e-9
+            with pytest.raises(sp.SetpointError, match="refusing to send"):
+                encode(machine, past[None])
+
+
+def test_a_scale_whose_counts_overflow_int32_is_refused_when_encoding(job):
+    """(The machine file refuses such a scale when it is read; built past that check, encoding refuses it too.)"""
+    huge = dataclasses.replace(job.machine, drives=tuple(dataclasses.replace(d, counts_per_meter=1e10)
+                                                         for d in job.machine.drives))
+    with pytest.raises(sp.SetpointError, match="the drives' counts cannot carry the stream"):
+        encode(huge, np.array([[0.5, 0.75, 0.75]]))
+
+
+def test_validation_refuses_a_position_that_is_not_a_number(job, stream):
+    bad = stream.position.copy()
+    bad[3000, 2] = np.nan
+    with pytest.raises(sp.SetpointError, match=r"cycle 3000\): position nan is not a number"):
+        validate(dataclasses.replace(stream, position=bad), job.machine)
