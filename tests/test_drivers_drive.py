@@ -18,6 +18,7 @@ from orthoglide.drivers import frames
 from orthoglide.drivers.drive import DriveError, DriveGroup, csp_configuration
 from orthoglide.drivers.feedback import Feedback
 from orthoglide.drivers.sim_drive import SimulatedDrives
+from orthoglide.servo.clock import CycleClock
 
 NODES = (1, 2, 3)
 POSITIONS = (1000, -2000, 3_000_000)
@@ -32,17 +33,17 @@ class Machine:
     bus: can.BusABC             # the controller's connection, shared with the group
     capture: can.BusABC
 
-    def run(self, streams, cycles, start=0, period=0.001):
-        """A minimal 1 kHz CSP loop: RPDOs, SYNC, fault poll, sleep to the next cycle."""
-        t0 = time.perf_counter()
+    def run(self, targets, cycles, start=0, period=0.001):
+        """Cycles start .. start + cycles - 1 of `targets` as the servo loop sends them (the group's
+        `load` and `send_cycle` on the production cycle clock), polling faults each cycle."""
+        group = self.group
+        group.load(targets)
+        clock = CycleClock(period, capacity=cycles)
+        clock.start()
         for k in range(start, start + cycles):
-            for stream in streams:
-                self.bus.send(stream.frame(k))
-            self.bus.send(self.group.sync)
-            self.group.faults.poll(time.monotonic())
-            pause = t0 + (k - start + 1) * period - time.perf_counter()
-            if pause > 0:
-                time.sleep(pause)
+            clock.wait_next()
+            group.send_cycle(k)
+            group.poll_faults(time.monotonic())
         return start + cycles - 1
 
     def settle(self, cycle, nodes=NODES, timeout=1.0):
@@ -99,7 +100,7 @@ def test_bring_up_cycles_and_bring_down_follow_the_cia402_start_up_sequence(mach
     counts = group.bring_up()
     assert counts.tolist() == list(POSITIONS)
     targets = ramp(counts, 300, 50).astype(np.int32)
-    last = machine.run(group.streams(targets), 300)
+    last = machine.run(targets, 300)
     machine.settle(last)
     feedback = group.feedback
     assert feedback.received_cycle.tolist() == [last] * 3
@@ -179,7 +180,7 @@ def test_injected_following_error_reaches_the_controller_as_emcy_0x8611(machine)
     group = machine.group
     counts = group.bring_up()
     machine.sims.inject(1, 'following_error')
-    machine.run(group.streams(ramp(counts, 60, 1000)), 60)           # 20 cycles to leave the window
+    machine.run(ramp(counts, 60, 1000), 60)             # 20 cycles to leave the window
     time.sleep(0.02)
     assert group.faults.poll(time.monotonic()) >= 1
     first = group.faults.first
@@ -192,11 +193,11 @@ def test_injected_following_error_reaches_the_controller_as_emcy_0x8611(machine)
 def test_injected_drive_fault_reaches_the_controller_as_its_emcy(machine):
     group = machine.group
     counts = group.bring_up()
-    streams = group.streams(ramp(counts, 100, 10))
-    machine.run(streams, 50)
+    targets = ramp(counts, 100, 10)
+    machine.run(targets, 50)
     assert group.faults.poll(time.monotonic()) == 0
     machine.sims.inject(2, 'drive_fault')
-    last = machine.run(streams, 50, start=50)
+    last = machine.run(targets, 50, start=50)
     machine.settle(last)
     assert group.faults.poll(time.monotonic()) == 1
     assert (group.faults.first.node_id, group.faults.first.code, group.faults.first.register) == (2, 0x2310, 0x03)
@@ -207,21 +208,24 @@ def test_lost_heartbeat_is_a_fault_after_three_periods_while_pdos_continue(machi
     group = machine.group
     counts = group.bring_up()
     machine.sims.inject(3, 'lost_heartbeat')
-    last = machine.run(group.streams(ramp(counts, 300, 10)), 300)
+    lost = time.monotonic()                  # the last heartbeat came at most one period before
+    last = machine.run(ramp(counts, 300, 10), 300)
     machine.settle(last)
     faults = [(f.node_id, f.source, f.code) for f in group.faults.log]
     assert faults == [(3, 'heartbeat', 0x8130)]
+    # overdue three periods after the last heartbeat: 2 to 3 periods after the loss, plus a poll
+    assert 2 * HEARTBEAT - 0.005 <= group.faults.log[0].time - lost <= 3 * HEARTBEAT + 0.1
     assert group.feedback.received_cycle.tolist() == [last] * 3
 
 
 def test_silent_drive_stops_its_feedback_and_its_heartbeat(machine):
     group = machine.group
     counts = group.bring_up()
-    streams = group.streams(ramp(counts, 300, 10))
-    machine.run(streams, 20)
+    targets = ramp(counts, 300, 10)
+    machine.run(targets, 20)
     machine.settle(19)
     machine.sims.inject(1, 'silent')
-    last = machine.run(streams, 280, start=20)
+    last = machine.run(targets, 280, start=20)
     machine.settle(last, nodes=(2, 3))
     received = group.feedback.received_cycle.tolist()
     assert received[0] <= 20 and received[1:] == [last, last]

@@ -109,3 +109,11 @@ def test_validation_refuses_a_position_that_is_not_a_number(job, stream):
     bad[3000, 2] = np.nan
     with pytest.raises(sp.SetpointError, match=r"cycle 3000\): position nan is not a number"):
         validate(dataclasses.replace(stream, position=bad), job.machine)
+
+
+def test_the_reported_peaks_are_the_streams_own_by_finite_differences(job, stream):
+    from orthoglide.model.differences import peaks
+    report = validate(stream, job.machine)
+    use = peaks(stream.position, stream.cycle_time) / job.machine.limits
+    np.testing.assert_allclose([report.velocity, report.acceleration, report.jerk], use, rtol=1e-12)
+    assert np.all(use > 0.05)
