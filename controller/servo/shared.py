@@ -1,0 +1,188 @@
+"""Shared memory between the servo process and everyone else, with nothing the servo could wait on.
+
+The servo loop shares three kinds of structure with the rest of the controller (see
+docs/servo-design.md), each a numpy view of a `multiprocessing.shared_memory` block
+with exactly one writer and no lock:
+
+* `Ring`: records of one structured dtype in a circular buffer. The writer first
+  advances `reserved` over the slots it is about to fill, copies the records in, then
+  advances `head`; a reader keeps its own position, copies what lies below `head`, and
+  checks afterwards against `reserved` that the writer has not started on those slots
+  meanwhile (such a copy may be torn, and is reported as lost, never returned). With `tail`
+  (advanced by the one consumer) the writer also knows how much room there is: the
+  setpoint ring's producer never overwrites what the servo has not taken.
+* `Slot`: a single record written by one side and read by the other, guarded by a
+  sequence number that is odd while the record is being written (a seqlock): the
+  reader retries a copy that straddled a write, so it never sees half of one. The
+  command slot and the status block are slots.
+
+Ordering: the writer stores the record first and the counter last; CPython executes
+the stores in order and x86 keeps them in order for every other core. A counter is an
+aligned 8-byte word, read and written whole.
+"""
+
+from __future__ import annotations
+
+from multiprocessing import shared_memory
+
+import numpy as np
+
+_COUNTERS = np.dtype([("head", "<u8"), ("reserved", "<u8"), ("tail", "<u8")])
+_SEQUENCE = np.dtype("<u8")
+
+
+class _Block:
+    """A named shared-memory block: created by its owner, attached by name by the others."""
+
+    def __init__(self, size: int, name: str | None, create: bool):
+        self.memory = shared_memory.SharedMemory(name=name, create=create, size=size if create else 0)
+        self.owner = create
+
+    @property
+    def name(self) -> str:
+        return self.memory.name
+
+    def close(self) -> None:
+        """Detach; the owner also frees the block."""
+        self.memory.close()
+        if self.owner:
+            self.memory.unlink()
+
+
+class Ring(_Block):
+    """`capacity` records of `dtype` in shared memory; one writer, any number of readers."""
+
+    def __init__(self, dtype: np.dtype, capacity: int, name: str | None = None, create: bool = True):
+        self.dtype = np.dtype(dtype)
+        self.capacity = int(capacity)
+        if self.capacity < 1:
+            raise ValueError(f"a ring needs a capacity of at least 1 record, got {capacity}")
+        super().__init__(_COUNTERS.itemsize + self.capacity * self.dtype.itemsize, name, create)
+        buffer = self.memory.buf
+        self._counters = np.ndarray((), _COUNTERS, buffer, 0)
+        self.records = np.ndarray((self.capacity,), self.dtype, buffer, _COUNTERS.itemsize)
+        if create:
+            self._counters[()] = (0, 0, 0)
+
+    @classmethod
+    def attach(cls, name: str, dtype: np.dtype, capacity: int) -> "Ring":
+        return cls(dtype, capacity, name, create=False)
+
+    @property
+    def head(self) -> int:
+        """Records written so far."""
+        return int(self._counters["head"])
+
+    @property
+    def tail(self) -> int:
+        """Records the consumer has taken (0 for a ring nobody consumes)."""
+        return int(self._counters["tail"])
+
+    # -- the writer --------------------------------------------------------------------
+    def room(self) -> int:
+        """Records the writer may add without overwriting what the consumer has not taken."""
+        return self.capacity - (self.head - self.tail)
+
+    def write(self, records: np.ndarray) -> None:
+        """Copy `records` in at the head, then publish them (advance `head`).
+
+        The caller decides whether lapping the readers is allowed: a producer checks
+        `room()` first; a publisher that readers must keep up with (the state ring) does not.
+        """
+        count = len(records)
+        if count > self.capacity:
+            raise ValueError(f"{count} records do not fit a ring of {self.capacity}")
+        head = self.head
+        self._counters["reserved"] = head + count
+        start = head % self.capacity
+        first = min(count, self.capacity - start)
+        self.records[start:start + first] = records[:first]
+        self.records[:count - first] = records[first:]
+        self._counters["head"] = head + count
+
+    def write_one(self) -> np.ndarray:
+        """The record at the head, to fill in place before `publish_one` (no allocation)."""
+        head = self.head
+        self._counters["reserved"] = head + 1
+        return self.records[head % self.capacity]
+
+    def publish_one(self) -> None:
+        self._counters["head"] = self.head + 1
+
+    # -- readers -------------------------------------------------------------------------
+    def read(self, position: int, out: np.ndarray) -> tuple[int, int]:
+        """Copy records from `position` into `out`: (records copied, records lost before them).
+
+        Records the writer has already overwritten are lost: the copy starts after them
+        (and says how many), and a copy the writer lapped while it was made is not
+        returned as read. The reader's next position is position + lost + copied.
+        """
+        head = self.head
+        lost = max(0, int(self._counters["reserved"]) - self.capacity - position)
+        position += lost
+        count = min(len(out), head - position)
+        if count <= 0:
+            return 0, lost
+        start = position % self.capacity
+        first = min(count, self.capacity - start)
+        out[:first] = self.records[start:start + first]
+        out[first:count] = self.records[:count - first]
+        lapped = int(self._counters["reserved"]) - self.capacity - position   # slots rewritten meanwhile
+        if lapped > 0:
+            return 0, lost + min(lapped, count)
+        return count, lost
+
+    # -- the consumer ----------------------------------------------------------------------
+    def consume(self, count: int) -> None:
+        """The consumer has taken `count` more records: the writer may reuse their slots."""
+        self._counters["tail"] = self.tail + count
+
+
+class Slot(_Block):
+    """One record of `dtype` written by one side, read whole by the others (a seqlock)."""
+
+    def __init__(self, dtype: np.dtype, name: str | None = None, create: bool = True):
+        self.dtype = np.dtype(dtype)
+        super().__init__(_SEQUENCE.itemsize + self.dtype.itemsize, name, create)
+        buffer = self.memory.buf
+        self._sequence = np.ndarray((), _SEQUENCE, buffer, 0)
+        self.record = np.ndarray((), self.dtype, buffer, _SEQUENCE.itemsize)
+        if create:
+            self._sequence[()] = 0
+            self.record[()] = np.zeros((), self.dtype)
+
+    @classmethod
+    def attach(cls, name: str, dtype: np.dtype) -> "Slot":
+        return cls(dtype, name, create=False)
+
+    @property
+    def sequence(self) -> int:
+        """Even: that many writes done, the record whole; odd: a write under way."""
+        return int(self._sequence[()])
+
+    def begin(self) -> np.ndarray:
+        """Start a write: the record to fill in place, then `end()`."""
+        self._sequence[()] = self.sequence + 1
+        return self.record
+
+    def end(self) -> None:
+        self._sequence[()] = self.sequence + 1
+
+    def write(self, record) -> None:
+        self.begin()[()] = record
+        self.end()
+
+    def read(self, out: np.ndarray, attempts: int = 1000) -> int:
+        """Copy the record whole into `out` (a 0-d array of the dtype); its sequence number.
+
+        Retries a copy that a write overlapped; after `attempts` it gives up with -1
+        (the writer is writing faster than a copy takes, or died mid-write).
+        """
+        for _ in range(attempts):
+            before = self.sequence
+            if before & 1:
+                continue
+            out[()] = self.record
+            if self.sequence == before:
+                return before
+        return -1
