@@ -218,3 +218,29 @@ def test_global_control_points_keep_the_table_limits_exactly(job_files):
     assert np.abs(second).max() <= table.max_acceleration * dt * dt * (1 + 1e-12)
     assert np.abs(second).max() > 0.9 * table.max_acceleration * dt * dt     # both limits are used, not avoided
     assert np.abs(first).max() > 0.9 * table.max_velocity * dt
+
+
+def _path_cases(job_files):
+    paper = load_job(PAPER_JOB)
+    several = load_job(job_files(PAPER_JOB_TEXT, machine_text(**{"table:    {origin":
+                                                                  "table:    {origin: [0.0, 0.0], direction_deg: 0.0}"})))
+    on_limit = load_job(job_files("machine: machine.yaml\npath:\n  - circle: {centre: [-0.6, -0.3], diameter: 0.2, "
+                                  "duration: 10.0}\n", name="limit.yaml"))
+    return [("paper", paper), ("several minima", several), ("on the table's limit", on_limit)]
+
+
+@pytest.mark.parametrize("objective", ["kappa", "manipulability", "weighted"])
+def test_path_optimum_is_the_per_point_optimum_along_a_path(job_files, objective):
+    """Tracking the optimum along the path gives the global search's result at every point."""
+    from orthoglide.config.job import DEFAULT_WEIGHTS, Objective
+    chosen = Objective(objective, **(DEFAULT_WEIGHTS if objective == "weighted" else {}))
+    for name, job in _path_cases(job_files):
+        xy = plan_job(job, "fixed", step=0.002).xy if name != "several minima" else \
+            0.6 * np.column_stack([np.cos(np.linspace(0, 6.3, 3000)), np.sin(np.linspace(0, 6.3, 3000))]) + [0.1, 0.4]
+        full = redundancy.per_point_optimum(job.machine, xy, chosen)
+        tracked = redundancy.path_optimum(job.machine, xy, chosen, chunk=700)
+        reachable = np.isfinite(full)
+        np.testing.assert_array_equal(np.isfinite(tracked), reachable)
+        c_full = redundancy.admissible_cost(job.machine, xy[reachable], full[reachable], chosen)[0]
+        c_tracked = redundancy.admissible_cost(job.machine, xy[reachable], tracked[reachable], chosen)[0]
+        assert np.all(c_tracked <= c_full * (1 + 1e-9)), (name, np.max(c_tracked / c_full))

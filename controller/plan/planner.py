@@ -88,7 +88,7 @@ def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None
     if strategy == "fixed":
         rho1 = np.full(len(t), start)
     elif strategy == "optimal":
-        rho1 = redundancy.per_point_optimum(machine, xy, job.objective)
+        rho1 = redundancy.path_optimum(machine, xy, job.objective)
     elif strategy == "least_norm":
         rho1 = redundancy.least_norm(machine, path.point, path.tangent, s, start)
     elif strategy == "global":

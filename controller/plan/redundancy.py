@@ -75,6 +75,82 @@ def per_point_optimum(machine: Machine, xy: np.ndarray, objective: Objective = K
     return best_x
 
 
+def path_optimum(machine: Machine, xy: np.ndarray, objective: Objective = KAPPA, anchor_every: int = 16,
+                 chunk: int = 4096) -> np.ndarray:
+    """`per_point_optimum` along a path, whose consecutive points are close: the same optima, far faster.
+
+    Every `anchor_every`-th point (and the last) gets the full global search. Between two
+    anchors the optimum moves little, so each point in between is refined by Newton's
+    method from the anchors' optima interpolated; where it converges to an interior
+    minimum that is, at that point, no worse than either anchor's own optimum, that is
+    the point's optimum (the basin of the global optimum at both ends). Wherever it does
+    not converge, ends worse, or the minimum sits on an edge of the admissible set (a soft
+    limit, a singularity margin), the points of that gap get the full search too. What stays assumed: no better basin appears and vanishes again
+    between two anchors (16 points: 16 ms of path at the 1 ms cycle). Memory is bounded
+    by `chunk` points at a time, whatever the path's length.
+    """
+    count = len(xy)
+    result = np.full(count, np.nan)
+    for start in range(0, count, chunk):
+        stop = min(count, start + chunk + 1)              # the next chunk's first point is an anchor here too
+        result[start:stop] = _path_chunk(machine, xy[start:stop], objective, anchor_every)
+    return result
+
+
+def _path_chunk(machine: Machine, xy: np.ndarray, objective: Objective, every: int) -> np.ndarray:
+    count = len(xy)
+    anchors = np.unique(np.r_[np.arange(0, count, every), count - 1])
+    best = np.full(count, np.nan)
+    best[anchors] = per_point_optimum(machine, xy[anchors], objective)
+    inner = np.setdiff1d(np.arange(count), anchors)
+    if len(inner) == 0:
+        return best
+    gap = np.searchsorted(anchors, inner) - 1                 # the anchors on either side: gap, gap + 1
+    points = xy[inner]
+
+    def f(x):
+        return admissible_cost(machine, points, x, objective)[0]
+
+    x_left, x_right = best[anchors[gap]], best[anchors[gap + 1]]
+    share = (inner - anchors[gap]) / (anchors[gap + 1] - anchors[gap])
+    found, cost, ok = _newton(f, x_left + share * (x_right - x_left))
+    # no worse than either anchor's own optimum, taken at this point: the same basin as both
+    ok &= (cost <= f(x_left) * (1 + 1e-12)) & (cost <= f(x_right) * (1 + 1e-12))
+    redo = np.isin(gap, np.unique(gap[~ok]))
+    best[inner[~redo]] = found[~redo]
+    if redo.any():
+        best[inner[redo]] = per_point_optimum(machine, xy[inner[redo]], objective)
+    return best
+
+
+NEWTON_STEP = 1e-5          # m: the finite-difference step of the Newton refinement
+NEWTON_ITERATIONS = 3
+
+
+def _newton(f, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Newton's method on the cost of each point from x, by central differences; (x, cost, converged).
+
+    Converged: every step finite, the curvature positive (a minimum, not an edge: the
+    cost finite on both sides), the last step below 1e-9 m, and the cost no higher than
+    where it started.
+    """
+    h = NEWTON_STEP
+    x = x.copy()
+    start_cost = f(x)
+    ok = np.isfinite(x) & np.isfinite(start_cost)
+    step = np.full(len(x), np.inf)
+    for _ in range(NEWTON_ITERATIONS):
+        centre, plus, minus = f(x), f(x + h), f(x - h)
+        with np.errstate(invalid="ignore", divide="ignore"):        # inf beside an edge: not converged
+            curvature = plus - 2 * centre + minus
+            step = np.where(curvature > 0, -h * (plus - minus) / (2 * curvature), np.inf)
+        ok &= np.isfinite(step) & np.isfinite(plus) & np.isfinite(minus) & (np.abs(step) < 1e-2)
+        x = np.where(ok, x + step, x)
+    final = f(x)
+    ok &= (np.abs(step) < 1e-9) & np.isfinite(final) & (final <= start_cost)
+    return x, final, ok
+
+
 def _golden(f, low: np.ndarray, high: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
     """Golden-section search of each bracket [low, high] at once; the best point seen in each."""
     best_x, best_f = low.copy(), np.full(len(low), np.inf)
