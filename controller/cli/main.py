@@ -364,6 +364,20 @@ def cmd_place(args) -> int:
     return 0
 
 
+def cmd_init(args) -> int:
+    from orthoglide.data import copy_shipped
+
+    try:
+        files = copy_shipped(args.directory, overwrite=args.overwrite)
+    except FileExistsError as exc:
+        raise UserError(f"{exc.filename}: {exc.strerror} (give --overwrite to replace them)") from None
+    for path in files:
+        print(f"wrote {path}")
+    jobs = Path(args.directory) / "jobs"
+    print(f"edit {Path(args.directory) / 'machine.yaml'} for your machine; try: orthoglide check {jobs / 'paper-circle.yaml'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="orthoglide", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log what the controller does")
@@ -429,6 +443,11 @@ def build_parser() -> argparse.ArgumentParser:
     place.add_argument("--rotate", action="store_true", help="search the part's rotation too")
     place.add_argument("--out", required=True, help="the job with its placement, as YAML (and a .png beside it)")
     place.set_defaults(run=cmd_place)
+
+    init = commands.add_parser("init", help="write an editable copy of the default machine and the example jobs")
+    init.add_argument("directory", help="where: DIRECTORY/machine.yaml, DIRECTORY/jobs/*.yaml")
+    init.add_argument("--overwrite", action="store_true", help="replace files of the copy that exist already")
+    init.set_defaults(run=cmd_init)
     return parser
 
 
