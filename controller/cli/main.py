@@ -373,8 +373,32 @@ def cmd_init(args) -> int:
         raise UserError(f"{exc.filename}: {exc.strerror} (give --overwrite to replace them)") from None
     for path in files:
         print(f"wrote {path}")
-    jobs = Path(args.directory) / "jobs"
-    print(f"edit {Path(args.directory) / 'machine.yaml'} for your machine; try: orthoglide check {jobs / 'paper-circle.yaml'}")
+    directory = Path(args.directory)
+    print(f"edit {directory / 'machine.yaml'} for your machine; try: "
+          f"orthoglide check {directory / 'jobs' / 'paper-circle.yaml'}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from orthoglide.config.machine import load_machine
+    from orthoglide.report.run_report import read_run, write_report
+
+    record = read_run(args.run_dir)
+    name = args.machine or (record.summary or {}).get("machine")
+    if name is None:
+        raise UserError(f"{args.run_dir}: its summary.json does not name the machine: give --machine FILE")
+    machine_file = job_path(name)                    # a shipped file by its repository path, as a job
+    if not machine_file.is_file():
+        raise UserError(f"{args.run_dir}: machine {name}: not found from here: give --machine FILE")
+    out = Path(args.out) if args.out else Path(args.run_dir) / "report"
+    try:
+        files = write_report(record, load_machine(machine_file), out)
+    except ImportError:
+        raise UserError("report draws its figures with matplotlib: pip install 'orthoglide[plot]'") from None
+    print(f"{args.run_dir}: {(record.summary or {}).get('outcome', 'no summary')}, {record.cycles} cycles logged")
+    for note in record.notes:
+        print(f"note: {note}")
+    print(f"wrote {files[0]}" + (f" and {len(files) - 1} figures in {out}" if len(files) > 1 else ""))
     return 0
 
 
@@ -448,6 +472,12 @@ def build_parser() -> argparse.ArgumentParser:
     init.add_argument("directory", help="where: DIRECTORY/machine.yaml, DIRECTORY/jobs/*.yaml")
     init.add_argument("--overwrite", action="store_true", help="replace files of the copy that exist already")
     init.set_defaults(run=cmd_init)
+
+    report = commands.add_parser("report", help="a run log as figures and one self-contained HTML page")
+    report.add_argument("run_dir", metavar="RUN_DIR", help="the run log directory (orthoglide run --log)")
+    report.add_argument("--out", help="directory for report.html and the figures (default RUN_DIR/report)")
+    report.add_argument("--machine", help="machine file (default: the one the run's summary.json names)")
+    report.set_defaults(run=cmd_report)
     return parser
 
 
