@@ -95,7 +95,8 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     records = CycleRecords(_capacity(job, plan))
     with ExitStack() as stack:
         runlog = RunLog(log_dir, records, on_failure=stop)      # a log that cannot be written stops the job
-        summary = {"job": job.file, "machine": machine.file, "bus": {"interface": interface, "channel": channel},
+        summary = {"job": str(Path(job.file).resolve()), "machine": str(Path(machine.file).resolve()),
+                   "bus": {"interface": interface, "channel": channel},
                    "outcome": Outcome.REFUSED.value, "reason": "the run did not start"}
         stack.callback(lambda: runlog.close(summary))
         if interface == "virtual" and simulated is None:
