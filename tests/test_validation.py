@@ -117,3 +117,53 @@ def test_the_reported_peaks_are_the_streams_own_by_finite_differences(job, strea
     use = peaks(stream.position, stream.cycle_time) / job.machine.limits
     np.testing.assert_allclose([report.velocity, report.acceleration, report.jerk], use, rtol=1e-12)
     assert np.all(use > 0.05)
+
+
+def test_a_rate_violation_is_named_at_the_cycle_of_the_step(job, stream):
+    bad = stream.position.copy()
+    bad[6000:, 0] += 2e-7                  # a 0.2 um step: the third difference first sees it at cycle 6000
+    with pytest.raises(sp.SetpointError, match=r"at t = 6.0000 s \(cycle 6000\), table: jerk"):
+        validate(dataclasses.replace(stream, position=bad), job.machine)
+
+
+def test_a_path_deviation_is_named_at_its_worst_cycle(job, stream):
+    """A smooth 60 um offset of one slider from mid-job on: within every rate, off the path after it."""
+    bad = stream.position.copy()
+    start = stream.path_start + 3000
+    bad[start:start + 200, 2] += 30e-6 * (1 - np.cos(np.linspace(0, np.pi, 200)))
+    bad[start + 200:, 2] += 60e-6
+    from orthoglide.model import kinematics as kin
+    sent = decode(job.machine, encode(job.machine, bad))                # what the validation judges
+    deviation = np.linalg.norm(kin.forward(job.machine.geometry, sent[stream.path_start:], stream.plan.assembly)
+                               - stream.plan.xy, axis=1)
+    expected = stream.path_start + int(np.argmax(deviation))          # the refusal names the worst cycle
+    assert deviation.max() > job.machine.motion.path_tolerance and expected > start
+    with pytest.raises(sp.SetpointError, match=rf"\(cycle {expected}\): path deviation"):
+        validate(dataclasses.replace(stream, position=bad), job.machine)
+
+
+def test_a_pose_the_links_cannot_reach_is_refused_as_off_the_path(job, stream):
+    """Joints inside their travel and every rate, but for a while the links cannot meet (A and B more
+    than 2 L apart): forward kinematics has no answer there, and that is off the path, not unknown."""
+    from orthoglide.model import kinematics as kin
+    cycles = 4001
+    out = (1 - np.cos(np.linspace(0, 2 * np.pi, cycles))) / 2            # sliders out and back in 4 s, gently
+    position = np.column_stack([np.zeros(cycles), 0.75 + 0.7 * out, 0.75 + 0.7 * out])
+    unreachable = ~np.isfinite(kin.forward(job.machine.geometry, position, stream.plan.assembly)[:, 0])
+    assert unreachable.any() and not unreachable.all()
+    plan = dataclasses.replace(stream.plan, t=0.001 * np.arange(cycles),
+                               xy=kin.forward(job.machine.geometry, np.minimum(position, 1.0), stream.plan.assembly))
+    slow = dataclasses.replace(stream, position=position, velocity=np.zeros((cycles, 3)),
+                               acceleration=np.zeros((cycles, 3)), path_start=0, plan=plan)
+    with pytest.raises(sp.SetpointError, match="path deviation"):
+        validate(slow, job.machine)
+
+
+def test_a_stop_ramp_held_at_a_limit_says_so(job, caplog):
+    machine = job.machine
+    position = (machine.lower + machine.upper) / 2
+    position[1] = machine.upper[1] - 1e-3
+    velocity = np.array([0.0, machine.max_velocity[1], 0.0])
+    with caplog.at_level("WARNING", logger="orthoglide.stream.stop"):
+        controlled_stop(machine, position, velocity, np.zeros(3))
+    assert "the stop ramp reaches a joint limit and is held there" in caplog.text
