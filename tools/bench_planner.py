@@ -2,7 +2,10 @@
 """Benchmark: path points planned per second by each strategy, on 10,000 points of the paper circle.
 
 Prints figures; asserts nothing (machines here are shared and noisy). The fixed strategy
-is the baseline in the same run: it does no search at all, only inverse kinematics.
+is the baseline in the same run: it does no search at all, only inverse kinematics. The
+last rows time the per-point optimum itself on the same points both ways: the full
+global search at every point (`per_point_optimum`, what `optimal` did before) and
+tracked along the path (`path_optimum`, what it does now).
 Usage: tools/bench_planner.py [--points N] [--repeat R]
 """
 
@@ -14,6 +17,7 @@ import time
 
 from orthoglide.data import shipped
 from orthoglide.config.job import STRATEGIES, load_job
+from orthoglide.plan import redundancy
 from orthoglide.plan.planner import plan_job
 
 
@@ -34,7 +38,17 @@ def main(argv: list[str] | None = None) -> int:
             plan = plan_job(job, strategy, step=step)
             best = min(best, time.perf_counter() - start)
         print(f"{strategy:<11} {best:9.4f} {len(plan.t) / best:12.0f}")
+    xy = plan_job(job, "fixed", step=step).xy
+    for name, search in (("full search", redundancy.per_point_optimum), ("tracked", redundancy.path_optimum)):
+        best = min(_timed(lambda: search(job.machine, xy)) for _ in range(args.repeat))
+        print(f"{name:<11} {best:9.4f} {len(xy) / best:12.0f}   (the per-point optimum alone)")
     return 0
+
+
+def _timed(work) -> float:
+    start = time.perf_counter()
+    work()
+    return time.perf_counter() - start
 
 
 if __name__ == "__main__":
