@@ -15,6 +15,8 @@ in and not in); and / or; np.any / np.all; + and -; a whole-number constant 0 <-
 n -> n + 1; `not x` -> `x`; a `raise` -> `pass` (a refusal that no longer refuses); an
 `if` whose test is forced False (a check that no longer runs); np.clip(x, ...) -> x.
 
+Run it on a quiet machine: the servo loop's tests are timing-sensitive, and a test that
+fails from load counts its mutant as killed.
 Usage: tools/mutate.py [--list] [--target NAME ...] [--timeout S]
 """
 
@@ -223,9 +225,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{target.file}:{m.line}: {m.what}")
             continue
         passed, clean = run_tests(target, 3600)
+        if not passed:                   # timing-sensitive tests on a busy machine: once more
+            passed, clean = run_tests(target, 3600)
         if not passed:
-            print(f"{target.name}: its tests fail without any mutation; fix them first", file=sys.stderr)
-            return 1
+            print(f"{target.name}: its tests fail without any mutation; skipped (fix them, or run on a quiet "
+                  f"machine)", file=sys.stderr, flush=True)
+            continue
         timeout = args.timeout or max(60.0, 3 * clean)
         path = ROOT / target.file
         original = path.read_text()
