@@ -23,6 +23,21 @@ def machine_text(**replacements: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+@pytest.fixture(scope="session")
+def job():
+    """The paper's job on the shipped machine (read once: a Job is immutable)."""
+    from orthoglide.config.job import load_job
+    return load_job(PAPER_JOB)
+
+
+@pytest.fixture(scope="session")
+def stream(job):
+    """The paper job's validated setpoint stream from the machine's home."""
+    from orthoglide.plan.planner import plan_job
+    from orthoglide.run.checks import slowed_stream
+    return slowed_stream(job, job.machine.home, plan_job(job))
+
+
 @pytest.fixture
 def job_files(tmp_path):
     """write(job_text, machine=None) -> job path; the machine defaults to the shipped one."""

@@ -13,11 +13,6 @@ from conftest import PAPER_JOB, PAPER_JOB_TEXT, machine_text
 
 
 @pytest.fixture(scope="module")
-def job():
-    return load_job(PAPER_JOB)
-
-
-@pytest.fixture(scope="module")
 def plans(job):
     return {s: plan_job(job, s) for s in STRATEGIES}
 

@@ -16,16 +16,6 @@ from orthoglide.plan.planner import plan_job
 from conftest import PAPER_JOB, PAPER_JOB_TEXT, machine_text
 
 
-@pytest.fixture(scope="module")
-def job():
-    return load_job(PAPER_JOB)
-
-
-@pytest.fixture(scope="module")
-def stream(job):
-    return slowed_stream(job, job.machine.home, plan_job(job))
-
-
 def read_setpoints(path):
     with open(path) as f:
         assert f.readline().strip() == "t,rho1,rho2,rho3,v1,v2,v3"

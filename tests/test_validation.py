@@ -10,24 +10,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from orthoglide.config.job import load_job
 from orthoglide.plan.planner import plan_job
-from orthoglide.run.checks import slowed_stream
 from orthoglide.stream import setpoints as sp
 from orthoglide.stream.stop import controlled_stop
 from orthoglide.stream.validate import decode, encode, validate
 
-from conftest import PAPER_JOB
-
-
-@pytest.fixture(scope="module")
-def job():
-    return load_job(PAPER_JOB)
-
-
-@pytest.fixture(scope="module")
-def stream(job):
-    return slowed_stream(job, job.machine.home, plan_job(job))
 
 
 @pytest.mark.parametrize("axis", [0, 1, 2])

@@ -331,7 +331,7 @@ def cmd_place(args) -> int:
     after, _ = _worst(chosen)
     p = chosen.placement
     print(f"{args.job}: {job.strategy}, objective {job.objective.name}")
-    print(f"  as written: " + (f"worst kappa {before:.4f}" if before is not None else f"cannot be planned: {why}"))
+    print("  as written: " + (f"worst kappa {before:.4f}" if before is not None else f"cannot be planned: {why}"))
     print(f"  placed:     worst kappa {after:.4f}  placement offset [{p.offset[0]:.4f}, {p.offset[1]:.4f}] m, "
           f"rotate_deg {p.rotate_deg:.3f}, scale {p.scale:g}")
     with open(args.job) as f:
