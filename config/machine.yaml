@@ -35,5 +35,8 @@ motion:
   singularity_margin: 0.02            # smallest |sin| between links / |cos| link-slider
   max_path_acceleration: 2.0          # m/s^2, tool along the path (time law)
   max_path_jerk: 50.0                 # m/s^3
+  blend_tolerance: 20.0e-6            # m, how far a blended corner may leave the programmed path
+                                      # (G64 P and Q where the program gives none; 0: exact stops)
+  engage_z: 0.0                       # m, a program's Z at or below this is the tool cutting
 
 home: [0.0, 0.75, 0.75]               # rho1, rho2, rho3 (m): the rest pose; jobs start with a move from it

@@ -17,6 +17,7 @@ from orthoglide.config.yamlfile import ConfigError, Section, load_section
 from orthoglide.drivers import cia402
 from orthoglide.drivers.scaling import ScalingError, to_counts
 from orthoglide.model.kinematics import Geometry, unit
+from orthoglide.model.path import Blend
 
 JOINT_NAMES = ("table", "slider_a", "slider_b")
 DEFAULT_WAYPOINT_INTERVAL = 0.005     # s, when the file does not say: rounded to whole cycles
@@ -90,6 +91,12 @@ class Motion:
     singularity_margin: float
     max_path_acceleration: float
     max_path_jerk: float
+    blend_tolerance: float = 20e-6      # m: G64 P (and Q) where a program gives none
+    engage_z: float = 0.0               # m: a program's Z at or below this is the tool cutting
+
+    @property
+    def blend(self) -> Blend:
+        return Blend(self.blend_tolerance, self.blend_tolerance)
 
 
 @dataclass(frozen=True)
@@ -262,6 +269,8 @@ def _motion(root: Section) -> Motion:
         motion.number("singularity_margin", 0.02, min=0.0, max=1.0),
         motion.number("max_path_acceleration", 2.0, above=0.0, unit="m/s^2"),
         motion.number("max_path_jerk", 50.0, above=0.0, unit="m/s^3"),
+        motion.number("blend_tolerance", 20e-6, min=0.0, max=0.01, unit="m"),
+        motion.number("engage_z", 0.0, min=-1.0, max=1.0, unit="m"),
     )
     motion.done()
     return result

@@ -1,16 +1,33 @@
 """Geometric paths on the work-piece (table frame): lines and arcs, parametrised by arc length.
 
-A `Path` is a chain of segments that join end to start. It evaluates positions and unit
-tangents at any arc lengths at once (vectorised), and tells where the tangent breaks
-(corners), which the time law turns into exact stops.
+A `Path` is a chain of segments that join end to start, with the tool events (spindle,
+coolant, engage, dwell, pause) that happen at its joints. It evaluates positions and
+unit tangents at any arc lengths at once (vectorised over the samples and the segments
+alike, so a path of 200,000 segments costs what its samples cost), and tells where the
+tangent breaks (corners). Each segment may carry the blending in force where it ends
+(`Blend`, G64 P Q / G61); the time law's look-ahead (`orthoglide.plan.blend`) decides
+from it which corners are blended and which are exact stops.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+
+@dataclass(frozen=True)
+class Blend:
+    """How a corner after a segment may be passed: within `tolerance` of the programmed
+    corner (G64 P, m; 0: an exact stop, G61), merging runs of lines that stay within
+    `merge` of one line (G64 Q, m)."""
+
+    tolerance: float
+    merge: float
+
+
+EXACT_STOP = Blend(0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -18,6 +35,7 @@ class Line:
     start: tuple[float, float]
     end: tuple[float, float]
     feed: float                      # m/s, the tool's speed along this segment
+    blend: Blend | None = None       # at its end; None: the machine's default
 
     @property
     def length(self) -> float:
@@ -25,7 +43,7 @@ class Line:
 
     def point(self, u: np.ndarray) -> np.ndarray:
         start, end = np.asarray(self.start), np.asarray(self.end)
-        return start + (u / self.length)[..., None] * (end - start)
+        return start + (np.asarray(u) / self.length)[..., None] * (end - start)
 
     def tangent(self, u: np.ndarray) -> np.ndarray:
         start, end = np.asarray(self.start), np.asarray(self.end)
@@ -34,15 +52,26 @@ class Line:
 
 @dataclass(frozen=True)
 class Arc:
+    """An arc about `centre`; with `radius_change` != 0 the radius changes linearly with
+    the angle (LinuxCNC's arcs whose end is not quite on the start's circle, which end
+    exactly at the programmed point). The parameter is the length along the mean radius,
+    which is the arc length to a relative (radius_change / (sweep radius))^2 / 2."""
+
     centre: tuple[float, float]
-    radius: float
+    radius: float                    # at the start
     start_angle: float               # radians, of the start point seen from the centre
     sweep: float                     # radians, > 0 counter-clockwise
     feed: float
+    radius_change: float = 0.0       # end radius - start radius
+    blend: Blend | None = None
 
     @property
     def length(self) -> float:
-        return self.radius * abs(self.sweep)
+        return abs(self.sweep) * (self.radius + 0.5 * self.radius_change)
+
+    @property
+    def min_radius(self) -> float:
+        return min(self.radius, self.radius + self.radius_change)
 
     @property
     def start(self) -> tuple[float, float]:
@@ -52,20 +81,62 @@ class Arc:
     def end(self) -> tuple[float, float]:
         return tuple(self.point(np.array(self.length)))
 
-    def _angle(self, u: np.ndarray) -> np.ndarray:
-        return self.start_angle + math.copysign(1.0, self.sweep) * np.asarray(u) / self.radius
-
     def point(self, u: np.ndarray) -> np.ndarray:
-        angle = self._angle(u)
-        return np.asarray(self.centre) + self.radius * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+        return _arc_point(np.asarray(self.centre), self.radius, self.start_angle, math.copysign(1.0, self.sweep),
+                          self.radius_change / abs(self.sweep), np.asarray(u, dtype=float))
 
     def tangent(self, u: np.ndarray) -> np.ndarray:
-        angle = self._angle(u)
-        direction = math.copysign(1.0, self.sweep)
-        return direction * np.stack([-np.sin(angle), np.cos(angle)], axis=-1)
+        return _arc_tangent(self.radius, self.start_angle, math.copysign(1.0, self.sweep),
+                            self.radius_change / abs(self.sweep), np.asarray(u, dtype=float))
+
+
+def _arc_angle(radius, rate, u):
+    """The angle turned phi(u) from u = radius phi + rate phi^2 / 2 (rate = dr/dphi), in a
+    form that is exact for rate = 0 and has no cancellation."""
+    return 2.0 * u / (radius + np.sqrt(np.maximum(radius * radius + 2.0 * rate * u, 0.0)))
+
+
+def _arc_point(centre, radius, start_angle, sign, rate, u):
+    phi = _arc_angle(radius, rate, u)
+    angle = start_angle + sign * phi
+    r = np.asarray(radius + rate * phi)[..., None]
+    return centre + r * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+
+
+def _arc_tangent(radius, start_angle, sign, rate, u):
+    phi = _arc_angle(radius, rate, u)
+    angle = start_angle + sign * phi
+    r = radius + rate * phi
+    radial = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    along = np.stack([-np.sin(angle), np.cos(angle)], axis=-1)
+    d = np.asarray(rate)[..., None] * radial + np.asarray(sign * r)[..., None] * along
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
 Segment = Line | Arc
+
+
+#: what each tool event means; every one happens with the tool at rest (an exact stop)
+EVENT_KINDS = {
+    "spindle_cw": "spindle on, clockwise (M3)", "spindle_ccw": "spindle on, counter-clockwise (M4)",
+    "spindle_stop": "spindle off (M5)", "spindle_speed": "spindle speed, rev/min (S)",
+    "coolant_mist": "mist coolant on (M7)", "coolant_flood": "flood coolant on (M8)",
+    "coolant_off": "coolant off (M9)", "engage": "tool engaged: Z down to cutting", "retract": "tool retracted: Z up",
+    "dwell": "dwell: hold still for `hold` s (G4)", "pause": "program pause (M0)",
+    "optional_pause": "optional pause (M1)", "tool_change": "tool change to T`value` (M6): a pause",
+}
+
+
+@dataclass(frozen=True)
+class ToolEvent:
+    """Something the tool does at a joint of the path (0: before the first segment,
+    len(segments): after the last), with the tool at rest; `hold` s of standing still."""
+
+    joint: int
+    kind: str
+    value: float | None = None
+    hold: float = 0.0
+    line: int | None = None          # the program line it came from, for the log
 
 
 @dataclass(frozen=True)
@@ -73,11 +144,27 @@ class Path:
     """Segments joined end to start; s runs from 0 to `length`."""
 
     segments: tuple[Segment, ...]
+    events: tuple[ToolEvent, ...] = ()
     breaks: np.ndarray = field(init=False, repr=False)   # cumulative arc length at each joint
+    _table: dict = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        lengths = [seg.length for seg in self.segments]
-        object.__setattr__(self, "breaks", np.concatenate([[0.0], np.cumsum(lengths)]))
+        count = len(self.segments)
+        table = {"arc": np.zeros(count, dtype=bool), "a": np.zeros((count, 2)), "b": np.zeros((count, 2)),
+                 "radius": np.ones(count), "angle": np.zeros(count), "sign": np.ones(count),
+                 "rate": np.zeros(count), "length": np.zeros(count)}
+        for i, seg in enumerate(self.segments):
+            if isinstance(seg, Arc):
+                table["arc"][i] = True
+                table["a"][i] = seg.centre
+                table["radius"][i], table["angle"][i] = seg.radius, seg.start_angle
+                table["sign"][i], table["rate"][i] = math.copysign(1.0, seg.sweep), seg.radius_change / abs(seg.sweep)
+            else:
+                table["a"][i] = seg.start
+                table["b"][i] = np.subtract(seg.end, seg.start) / seg.length
+            table["length"][i] = seg.length
+        object.__setattr__(self, "_table", table)
+        object.__setattr__(self, "breaks", np.concatenate([[0.0], np.cumsum(table["length"])]))
 
     @property
     def length(self) -> float:
@@ -88,34 +175,52 @@ class Path:
         index = np.clip(np.searchsorted(self.breaks, s, side="right") - 1, 0, len(self.segments) - 1)
         return index, s - self.breaks[index]
 
-    def _evaluate(self, s: np.ndarray, what: str) -> np.ndarray:
+    def _evaluate(self, s: np.ndarray, tangent: bool) -> np.ndarray:
         s = np.asarray(s, dtype=float)
-        index, local = self._locate(s)
-        out = np.empty(s.shape + (2,))
-        for i, segment in enumerate(self.segments):
-            mask = index == i
-            if mask.any():
-                out[mask] = getattr(segment, what)(local[mask])
-        return out
+        index, local = self._locate(s.ravel())
+        t = self._table
+        out = np.empty(local.shape + (2,))
+        line = ~t["arc"][index]
+        i, u = index[line], local[line]
+        out[line] = t["b"][i] if tangent else t["a"][i] + u[:, None] * t["b"][i]
+        i, u = index[~line], local[~line]
+        if len(i):
+            out[~line] = (_arc_tangent(t["radius"][i], t["angle"][i], t["sign"][i], t["rate"][i], u) if tangent
+                          else _arc_point(t["a"][i], t["radius"][i], t["angle"][i], t["sign"][i], t["rate"][i], u))
+        return out.reshape(s.shape + (2,))
 
     def point(self, s: np.ndarray) -> np.ndarray:
         """Positions (..., 2) at arc lengths s."""
-        return self._evaluate(s, "point")
+        return self._evaluate(s, tangent=False)
 
     def tangent(self, s: np.ndarray) -> np.ndarray:
         """Unit tangents dr/ds (..., 2) at arc lengths s."""
-        return self._evaluate(s, "tangent")
+        return self._evaluate(s, tangent=True)
+
+    def turns(self) -> np.ndarray:
+        """The tangent's turn (rad, signed) at each inner joint i = 1 .. len - 1 (index i - 1)."""
+        if len(self.segments) < 2:
+            return np.zeros(0)
+        before = self._end_tangents()[:-1]
+        after = self._start_tangents()[1:]
+        cross = before[:, 0] * after[:, 1] - before[:, 1] * after[:, 0]
+        return np.arctan2(cross, np.sum(before * after, axis=1))
+
+    def _start_tangents(self) -> np.ndarray:
+        return self.tangent(self.breaks[:-1])
+
+    def _end_tangents(self) -> np.ndarray:
+        t = self._table
+        out = t["b"].copy()
+        arc = np.nonzero(t["arc"])[0]
+        if len(arc):
+            out[arc] = _arc_tangent(t["radius"][arc], t["angle"][arc], t["sign"][arc], t["rate"][arc],
+                                    t["length"][arc])
+        return out
 
     def corners(self, tolerance_rad: float = 1e-9) -> list[int]:
         """Indices i of the joints between segment i-1 and i where the tangent breaks."""
-        result = []
-        for i in range(1, len(self.segments)):
-            before = self.segments[i - 1].tangent(np.array(self.segments[i - 1].length))
-            after = self.segments[i].tangent(np.array(0.0))
-            turn = math.atan2(before[0] * after[1] - before[1] * after[0], float(before @ after))
-            if abs(turn) > tolerance_rad:
-                result.append(i)
-        return result
+        return (np.nonzero(np.abs(self.turns()) > tolerance_rad)[0] + 1).tolist()
 
 
 @dataclass(frozen=True)
@@ -123,7 +228,8 @@ class Placement:
     """Where a part lies on the table: a point p of the part is at offset + R(rotate_deg) (scale p).
 
     Rotation and scale are about the part's own origin (the origin of its program or of
-    its `path:` coordinates); feeds are cutting speeds and do not scale.
+    its `path:` coordinates); feeds are cutting speeds and do not scale, nor do blend
+    tolerances (they bound the tool's deviation on the table).
     """
 
     offset: tuple[float, float] = (0.0, 0.0)
@@ -148,10 +254,11 @@ class Placement:
     def segment(self, segment: Segment) -> Segment:
         if isinstance(segment, Line):
             start, end = self.point(segment.start), self.point(segment.end)
-            return Line((float(start[0]), float(start[1])), (float(end[0]), float(end[1])), segment.feed)
+            return replace(segment, start=(float(start[0]), float(start[1])), end=(float(end[0]), float(end[1])))
         centre = self.point(segment.centre)
-        return Arc((float(centre[0]), float(centre[1])), segment.radius * self.scale,
-                   segment.start_angle + math.radians(self.rotate_deg), segment.sweep, segment.feed)
+        return replace(segment, centre=(float(centre[0]), float(centre[1])), radius=segment.radius * self.scale,
+                       radius_change=segment.radius_change * self.scale,
+                       start_angle=segment.start_angle + math.radians(self.rotate_deg))
 
     def path(self, path: Path) -> Path:
-        return Path(tuple(self.segment(s) for s in path.segments))
+        return Path(tuple(self.segment(s) for s in path.segments), path.events)

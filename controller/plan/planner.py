@@ -20,7 +20,9 @@ from orthoglide.model.differences import ORDERS, UNITS, differences
 from orthoglide.plan import redundancy
 from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
-from orthoglide.plan.timelaw import build_time_law
+from orthoglide.model.path import ToolEvent
+from orthoglide.plan.blend import BlendedPath, blend_path
+from orthoglide.plan.timelaw import TimeLaw, build_time_law
 
 CSV_HEADER = ("t", "x", "y", "rho1", "rho2", "rho3", "kappa")
 LIMIT_TOLERANCE = 1e-6      # m: a joint this close to a soft limit is "on" it
@@ -45,6 +47,8 @@ class Plan:
     notes: tuple[str, ...] = field(default=())   # what the strategy had to give up, if anything
     manipulability: np.ndarray | None = None      # (N,) w = sqrt(det(J J^T)) (sliders' part for `fixed`)
     objective: str = "kappa"                      # what `optimal` and `global` minimised
+    events: tuple[tuple[int, ToolEvent], ...] = ()  # (sample, event): the tool events, at rest, in order
+    blended: BlendedPath | None = None            # the path followed: blends, merges, stops, deviation
 
     @property
     def worst(self) -> int:
@@ -73,9 +77,11 @@ def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None
     `time_scale` > 1 runs the whole job that many times slower, s'(t) = s(t / scale):
     every axis slows down together and the poses along the path stay the same.
     """
-    machine, path = job.machine, job.path
+    machine = job.machine
     strategy = strategy or job.strategy
-    law = build_time_law(job.path, job.path_limits).scaled(time_scale)
+    blended, law = timed_path(job)
+    law = law.scaled(time_scale)
+    path = blended.path
     t = sample_times(law.duration, step or machine.motion.cycle_time)
     s, _, _ = law.sample(t)
     xy = path.point(s)
@@ -92,7 +98,7 @@ def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None
     elif strategy == "least_norm":
         rho1 = redundancy.least_norm(machine, path.point, path.tangent, s, start)
     elif strategy == "global":
-        rho1 = _global(job, law, t, start, notes)
+        rho1 = _global(job, path, law, t, start, notes)
     else:
         raise PlanError(f"unknown strategy '{strategy}'")
     if strategy == "optimal":                  # the same start as the others, to the last bit
@@ -107,7 +113,15 @@ def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None
         raise PlanError(f"path point {i} (t = {t[i]:.4f} s) crosses a parallel singularity")
     on_limit = np.any((rho <= machine.soft_lower + LIMIT_TOLERANCE) | (rho >= machine.soft_upper - LIMIT_TOLERANCE),
                       axis=1)
-    return Plan(strategy, t, xy, rho, k, int(assembly[0]), on_limit, tuple(notes), w, job.objective.name)
+    events = tuple((int(np.searchsorted(t, law.arrivals[joint] - 1e-12)), event) for joint, event in blended.events)
+    return Plan(strategy, t, xy, rho, k, int(assembly[0]), on_limit, tuple(notes), w, job.objective.name,
+                events, blended)
+
+
+def timed_path(job: Job) -> tuple[BlendedPath, TimeLaw]:
+    """The path the tool follows (blended within the tolerances) and its time law at the job's feeds."""
+    blended = blend_path(job.path, job.machine.motion.blend)
+    return blended, build_time_law(blended.path, job.path_limits, stops=blended.stops, holds=blended.holds)
 
 
 def _start_table_position(job: Job, first_xy: np.ndarray) -> float:
@@ -120,8 +134,8 @@ def _start_table_position(job: Job, first_xy: np.ndarray) -> float:
     return float(start)
 
 
-def _global(job: Job, law, t: np.ndarray, start: float, notes: list[str]) -> np.ndarray:
-    machine, path = job.machine, job.path
+def _global(job: Job, path, law, t: np.ndarray, start: float, notes: list[str]) -> np.ndarray:
+    machine = job.machine
 
     def xy_at(times: np.ndarray) -> np.ndarray:
         return path.point(law.sample(times)[0])

@@ -1,22 +1,33 @@
-"""The time law s(t): how far along the path the tool is at each instant.
+"""The time law s(t): how far along the path the tool is at each instant, with look-ahead.
 
-The tool starts and ends at rest. Along each segment it moves at the segment's feed,
-with jerk-limited ramps (Ruckig, one degree of freedom) at the start and end, where
-the feed changes, and at corners. Corners (a break in the tangent) are exact stops:
-the tool never leaves the path, at the cost of stopping there. Where consecutive
-segments join smoothly, the tool passes the joint at the lower of the two feeds.
+The tool starts and ends at rest, and stops where it is told to (exact stops: a corner
+that is not blended, a tool event). Each segment has a speed bound, its `cap`: its
+feed, and on an arc of radius r also sqrt(a r) and (j r^2)^(1/3), so that the sideways
+acceleration v^2 / r and the sideways jerk v^3 / r^2 stay within the path's limits
+(`max_path_acceleration`, `max_path_jerk`) there, and only there. A joint is passed at
+the lower of its two segments' caps, or slower where the segments around it are too
+short to reach that speed: grbl's planner does this with a backward and a forward pass
+over its junction speeds; so does this, with the jerk-limited distance in closed form,
+so that the passes are linear in the number of segments. Each segment is then one
+time-optimal jerk-limited 1-D move (Ruckig) between its joint speeds, or a cruise at
+its cap, and the law is kept as a table of constant-jerk phases, sampled vectorised.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import RuckigError, Trajectory
+from ruckig import RuckigError
 
 from orthoglide.config.limits import MAX_JOB_DURATION
-from orthoglide.model.path import Path
+from orthoglide.model.path import Arc, Path
 from orthoglide.model.profile import PathLimits, monotonic, profile
+
+#: the passes aim this far inside the closed-form distance, so that Ruckig's own
+#: numerics always find the monotonic move
+REACH_MARGIN = 1e-9
 
 
 class TimeLawError(ValueError):
@@ -25,16 +36,20 @@ class TimeLawError(ValueError):
 
 @dataclass(frozen=True)
 class TimeLaw:
-    """s(t) over the whole path as a chain of 1-D Ruckig moves."""
+    """s(t) as constant-jerk phases; `arrivals[i]` is when the tool reaches joint i,
+    `starts[i]` when it leaves it along segment i (later by the joint's hold)."""
 
-    starts: np.ndarray              # start time of each move
-    moves: tuple[Trajectory, ...]
+    phase_start: np.ndarray         # (K,) s
+    phase_state: np.ndarray         # (K, 4): s, ds/dt, d2s/dt2 at the phase's start, and its jerk
+    starts: np.ndarray              # (n,) s
+    arrivals: np.ndarray            # (n + 1,) s
     unscaled_duration: float
     time_scale: float = 1.0         # > 1: the same law run that many times slower
 
     def scaled(self, time_scale: float) -> "TimeLaw":
         """The same law run `time_scale` times slower: s'(t) = s(t / time_scale)."""
-        return TimeLaw(self.starts, self.moves, self.unscaled_duration, self.time_scale * time_scale)
+        return TimeLaw(self.phase_start * time_scale, self.phase_state, self.starts * time_scale,
+                       self.arrivals * time_scale, self.unscaled_duration, self.time_scale * time_scale)
 
     @property
     def duration(self) -> float:
@@ -42,58 +57,122 @@ class TimeLaw:
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(s, ds/dt, d2s/dt2) at times t (clamped to [0, duration])."""
-        scale = self.time_scale
-        s, v, a = self._sample_unscaled(np.asarray(t, dtype=float) / scale)
-        return s, v / scale, a / (scale * scale)
-
-    def _sample_unscaled(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        t = np.clip(t, 0.0, self.unscaled_duration)
-        index = np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.moves) - 1)
-        out = np.empty((3,) + t.shape)
-        flat_t, flat_i = t.ravel(), index.ravel()
-        flat = out.reshape(3, -1)
-        for k in range(flat_t.size):
-            move = self.moves[flat_i[k]]
-            p, v, a = move.at_time(min(flat_t[k] - self.starts[flat_i[k]], move.duration))
-            flat[0, k], flat[1, k], flat[2, k] = p[0], v[0], a[0]
-        return out[0], out[1], out[2]
+        k = self.time_scale
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration) / k
+        start = self.phase_start / k
+        index = np.clip(np.searchsorted(start, t, side="right") - 1, 0, len(start) - 1)
+        dt = t - start[index]
+        s0, v0, a0, j = self.phase_state[index].T
+        s = s0 + dt * (v0 + dt * (a0 / 2 + dt * j / 6))
+        v = v0 + dt * (a0 + dt * j / 2)
+        a = a0 + dt * j
+        return s, v / k, a / (k * k)
 
 
-def build_time_law(path: Path, limits: PathLimits) -> TimeLaw:
-    """Chain jerk-limited moves over the segments: stop at corners and at both ends."""
-    corners = set(path.corners())
+def segment_caps(path: Path, feeds: np.ndarray, limits: PathLimits) -> np.ndarray:
+    """Each segment's speed bound: its feed, and on arcs the sideways acceleration and jerk."""
+    caps = np.array(feeds, dtype=float)
+    for i, segment in enumerate(path.segments):
+        if isinstance(segment, Arc):
+            r = segment.min_radius
+            caps[i] = min(caps[i], math.sqrt(limits.max_acceleration * r), (limits.max_jerk * r * r) ** (1 / 3))
+    return caps
+
+
+def speed_change_distance(v_low: float, v_high: float, limits: PathLimits) -> float:
+    """The least distance in which a jerk-limited move changes speed between v_low and v_high,
+    starting and ending at zero acceleration (symmetric, so it is the mean speed times the time)."""
+    a, j = limits.max_acceleration, limits.max_jerk
+    change = v_high - v_low
+    time = change / a + a / j if change >= a * a / j else 2.0 * math.sqrt(max(change, 0.0) / j)
+    return 0.5 * (v_low + v_high) * time
+
+
+def reachable_speed(v: float, length: float, limits: PathLimits) -> float:
+    """The highest speed w >= v with speed_change_distance(v, w) <= length (closed form)."""
+    a, j = limits.max_acceleration, limits.max_jerk
+    if length <= 0.0:
+        return v
+    # the change stays below a^2/j (acceleration never saturates): with x = sqrt(w - v),
+    # length = (2 v + x^2) x / sqrt(j), a cubic with one real root
+    p, q = 2.0 * v, length * math.sqrt(j)
+    root = math.sqrt(q * q / 4 + p ** 3 / 27)
+    x = math.cbrt(q / 2 + root) + math.cbrt(q / 2 - root)
+    for _ in range(2):                              # polish against the cancellation above
+        x -= (x ** 3 + p * x - q) / (3 * x * x + p)
+    change = x * x
+    if change >= a * a / j:                          # saturated: a quadratic in the change
+        b = v / a + a / (2 * j)
+        change = a * (-b + math.sqrt(b * b - 2.0 * (v * a / j - length) / a))
+    return v + max(change, 0.0)
+
+
+def build_time_law(path: Path, limits: PathLimits, *, stops=None, feeds=None,
+                   holds: dict[int, float] | None = None) -> TimeLaw:
+    """The time law over `path`: at rest at both ends and at the joints `stops` (default:
+    the corners), holding still `holds[i]` s at joint i, each segment within its cap
+    (`feeds`, default the segments' feeds, bounded on arcs by `segment_caps`)."""
     count = len(path.segments)
-    feeds = [seg.feed for seg in path.segments]
-    # speed at each joint: 0 at the ends and at corners, else the lower neighbouring feed
-    speed = [0.0] + [0.0 if i in corners else min(feeds[i - 1], feeds[i]) for i in range(1, count)] + [0.0]
-    # backward pass: every segment must be able to brake from its entry to its exit speed
-    for i in range(count - 1, 0, -1):
-        if speed[i] > speed[i + 1] and _move(path, i, speed[i], speed[i + 1], feeds[i], limits) is None:
-            low, high = speed[i + 1], speed[i]
-            for _ in range(60):
-                mid = 0.5 * (low + high)
-                low, high = (mid, high) if _move(path, i, mid, speed[i + 1], feeds[i], limits) else (low, mid)
-            speed[i] = low
-    # forward pass: where a segment is too short to reach its exit speed, lower that speed
-    moves: list[Trajectory] = []
-    for i in range(count):
-        while (move := _move(path, i, speed[i], speed[i + 1], feeds[i], limits)) is None:
-            if speed[i + 1] == 0.0:
-                raise TimeLawError(f"segment {i + 1}: no jerk-limited move along it ends at rest")
-            speed[i + 1] = 0.0 if speed[i + 1] < 1e-9 else 0.8 * speed[i + 1]
-        moves.append(move)
-    starts = np.concatenate([[0.0], np.cumsum([m.duration for m in moves])])
-    if not starts[-1] <= MAX_JOB_DURATION:
-        raise TimeLawError(f"the path takes {starts[-1]:.6g} s at its feeds, more than MAX_JOB_DURATION, "
+    stops = set(path.corners() if stops is None else stops) | {0, count}
+    holds = holds or {}
+    caps = segment_caps(path, [seg.feed for seg in path.segments] if feeds is None else feeds, limits)
+    lengths = np.diff(path.breaks) * (1.0 - REACH_MARGIN)
+    speed = np.empty(count + 1)
+    speed[0] = speed[count] = 0.0
+    speed[1:count] = np.minimum(caps[:-1], caps[1:])
+    for joint in stops:
+        speed[joint] = 0.0
+    for i in range(count - 1, -1, -1):              # backward: every segment can brake to its exit speed
+        if speed[i] > speed[i + 1]:
+            speed[i] = min(speed[i], reachable_speed(speed[i + 1], lengths[i], limits))
+    for i in range(count):                          # forward: every segment can reach its exit speed
+        if speed[i + 1] > speed[i]:
+            speed[i + 1] = min(speed[i + 1], reachable_speed(speed[i], lengths[i], limits))
+    phase_start: list[float] = []
+    phase_state: list[tuple[float, float, float, float]] = []
+    starts, arrivals = np.empty(count), np.empty(count + 1)
+    now = 0.0
+    for i in range(count + 1):
+        arrivals[i] = now
+        if holds.get(i, 0.0) > 0.0:
+            phase_start.append(now)
+            phase_state.append((path.breaks[i], 0.0, 0.0, 0.0))
+            now += holds[i]
+        if i == count:
+            break
+        starts[i] = now
+        now = _segment_phases(path, i, speed, caps[i], limits, now, phase_start, phase_state)
+    if not now <= MAX_JOB_DURATION:
+        raise TimeLawError(f"the path takes {now:.6g} s at its feeds, more than MAX_JOB_DURATION, "
                            f"{MAX_JOB_DURATION:g} s (see the README's limits on input)")
-    return TimeLaw(starts[:-1], tuple(moves), float(starts[-1]))
+    phase_start.append(now)                         # the end: at rest
+    phase_state.append((path.length, 0.0, 0.0, 0.0))
+    return TimeLaw(np.array(phase_start), np.array(phase_state), starts, arrivals, now)
 
 
-def _move(path: Path, i: int, v_start: float, v_end: float, feed: float,
-          limits: PathLimits) -> Trajectory | None:
-    """Segment i's move between these joint speeds, or None if it would run backwards."""
-    try:
-        move = profile(path.breaks[i], path.breaks[i + 1], v_start, v_end, feed, limits)
-    except RuckigError:
-        return None
-    return move if monotonic(move) else None
+def _segment_phases(path: Path, i: int, speed: np.ndarray, cap: float, limits: PathLimits, now: float,
+                    phase_start: list, phase_state: list) -> float:
+    """Append segment i's phases (from time `now`); the time it ends. Lowers speed[i + 1]
+    where Ruckig finds no monotonic move (a numerical edge the passes leave)."""
+    start, end = path.breaks[i], path.breaks[i + 1]
+    if speed[i] == cap and speed[i + 1] == cap:
+        phase_start.append(now)
+        phase_state.append((start, cap, 0.0, 0.0))
+        return now + (end - start) / cap
+    while True:
+        try:
+            move = profile(start, end, speed[i], speed[i + 1], cap, limits)
+        except RuckigError:
+            move = None
+        if move is not None and monotonic(move):
+            break
+        if speed[i + 1] == 0.0:
+            raise TimeLawError(f"segment {i + 1}: no jerk-limited move along it ends at rest")
+        speed[i + 1] = 0.0 if speed[i + 1] < 1e-9 else 0.99 * speed[i + 1]
+    phases = move.profiles[0][0]
+    for duration, jerk, s, v, a in zip(phases.t, phases.j, phases.p, phases.v, phases.a):
+        if duration > 0.0:
+            phase_start.append(now)
+            phase_state.append((s, v, a, jerk))
+            now += duration
+    return now
