@@ -40,11 +40,19 @@ def profile(start: float, end: float, v_start: float, v_end: float, feed: float,
 
 
 def monotonic(trajectory: Trajectory) -> bool:
-    """True when the move never runs backwards along the path."""
-    extrema = trajectory.position_extrema[0]
-    start = trajectory.at_time(0.0)[0][0]
-    end = trajectory.at_time(trajectory.duration)[0][0]
-    return extrema.min >= start - 1e-12 and extrema.max <= end + 1e-12
+    """True when the move never runs backwards along the path: its speed is >= 0 throughout.
+
+    The speed is piecewise quadratic (constant jerk per phase), so its least value in each
+    phase is at an end of the phase or where the acceleration crosses zero.
+    """
+    for phases in trajectory.profiles[0]:
+        for duration, jerk, v, a in zip(phases.t, phases.j, phases.v, phases.a):
+            lowest = min(v, v + a * duration + jerk * duration * duration / 2)
+            if jerk != 0.0 and 0.0 < -a / jerk < duration:
+                lowest = min(lowest, v - a * a / (2 * jerk))
+            if lowest < -1e-12:
+                return False
+    return True
 
 
 def rest_to_rest_duration(length: float, feed: float, limits: PathLimits) -> float:

@@ -80,8 +80,12 @@ def segment_caps(path: Path, feeds: np.ndarray, limits: PathLimits) -> np.ndarra
 
 
 def speed_change_distance(v_low: float, v_high: float, limits: PathLimits) -> float:
-    """The least distance in which a jerk-limited move changes speed between v_low and v_high,
-    starting and ending at zero acceleration (symmetric, so it is the mean speed times the time)."""
+    """The distance of the fastest jerk-limited change of speed between v_low and v_high,
+    from and to zero acceleration (symmetric, so it is the mean speed times the time).
+
+    Within it, a move between these speeds always exists; a slightly shorter one can exist
+    too (a brief dip in speed first), so the passes built on it are safe, a little cautious.
+    """
     a, j = limits.max_acceleration, limits.max_jerk
     change = v_high - v_low
     time = change / a + a / j if change >= a * a / j else 2.0 * math.sqrt(max(change, 0.0) / j)
