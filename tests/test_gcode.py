@@ -177,7 +177,7 @@ def test_the_shipped_example_plans_inside_its_area(capsys):
 
 # -- where errors point -------------------------------------------------------------------------
 
-BAD_LINE = "G1 X110 M3 F600"
+BAD_LINE = "G1 X110 G41 F600"
 INLINE_LAYOUTS = [
     ("literal block", "  program: |\n    G21 G90\n    G0 X100 Y500\n    " + BAD_LINE + "\n"),
     ("strip chomping and a comment", "  program: |-   # the slot\n    G21 G90\n    G0 X100 Y500\n"
@@ -196,55 +196,71 @@ INLINE_LAYOUTS = [
 def test_inline_program_errors_name_their_line_in_the_job_file(capsys, job_files, name, body):
     text = "# a G-code job\n" + HEAD + "gcode:\n" + body
     path = job_files(text)
-    check_error(capsys, path, path, line_of(text, BAD_LINE), "gcode", r"unsupported word M3 \(spindle\)$")
+    check_error(capsys, path, path, line_of(text, BAD_LINE), "gcode", r"unsupported word G41 \(cutter radius compensation is not done here")
 
 
 def test_file_program_errors_name_their_line_in_the_gcode_file(capsys, job_files):
     program = "%\n(slot)\nG21 G90\nG0 X100 Y500\n\nG1 X110 F600\n" + BAD_LINE + "\nM30\n%\n"
     path = job_files(HEAD + "gcode:\n  file: slot.ngc\n")
     (path.parent / "slot.ngc").write_text(program)
-    check_error(capsys, path, path.parent / "slot.ngc", 7, "gcode", r"unsupported word M3 \(spindle\)$")
+    check_error(capsys, path, path.parent / "slot.ngc", 7, "gcode", r"unsupported word G41 \(cutter radius compensation is not done here")
 
 
 def test_file_program_with_crlf_line_ends_names_the_same_lines(capsys, job_files):
     path = job_files(HEAD + "gcode: {file: slot.ngc}\n")
     (path.parent / "slot.ngc").write_bytes(b"G21\r\nG0 X100 Y500\r\n" + BAD_LINE.encode() + b"\r\n")
-    check_error(capsys, path, path.parent / "slot.ngc", 3, "gcode", r"unsupported word M3")
+    check_error(capsys, path, path.parent / "slot.ngc", 3, "gcode", r"unsupported word G41")
 
 
 def test_read_gcode_reports_lines_from_first_line():
     with pytest.raises(ConfigError) as caught:
-        read_gcode(PREAMBLE + "G1 X110 Z1 F600\n", None, file="prog.ngc", first_line=40)
-    assert str(caught.value) == "prog.ngc:42: gcode: unsupported word Z1 (the path is in the XY plane)"
+        read_gcode(PREAMBLE + "G1 X110 A1 F600\n", None, file="prog.ngc", first_line=40)
+    assert str(caught.value) == "prog.ngc:42: gcode: unsupported word A1 (rotary axis)"
 
 
 # -- every refused program: exit 2, one line, the G-code file's line ---------------------------------
 
 # (name, program, needle for the bad line, message regex); the preamble sets mm, G90 and the start
 PROGRAM_CASES = [
-    ("Z word", PREAMBLE + "G1 X110 Z-1 F600\n", "Z-1", r"unsupported word Z-1 \(the path is in the XY plane\)$"),
-    ("another plane", PREAMBLE + "G18\n", "G18", r"unsupported word G18 \(only the XY plane, G17\)$"),
-    ("dwell", PREAMBLE + "G4 P0.5\n", "G4", r"unsupported word G4 \(dwell\)$"),
-    ("cutter compensation", PREAMBLE + "G41 D1\n", "G41", r"unsupported word G41 \(cutter compensation\)$"),
-    ("spindle", PREAMBLE + "M3 S12000\n", "M3", r"unsupported word M3 \(spindle\)$"),
-    ("tool change", PREAMBLE + "T2 M6\n", "T2", r"unsupported word T2 \(tool selection\)$"),
-    ("unknown letter", PREAMBLE + "G1 X110 Q5 F600\n", "Q5", r"unsupported word Q5$"),
+    ("another plane", PREAMBLE + "G18\n", "G18", r"unsupported word G18 \(only the XY plane, G17: this machine moves in XY\)$"),
+    ("other plane's arc", PREAMBLE + "G19 G2 Y10 Z5 J5 F600\n", "G19", r"unsupported word G19 \(only the XY plane"),
+    ("dwell without P", PREAMBLE + "G4\n", "G4", r"G4 needs its dwell P in seconds, 0..3600$"),
+    ("negative dwell", PREAMBLE + "G4 P-1\n", "G4", r"G4 needs its dwell P in seconds"),
+    ("cutter compensation", PREAMBLE + "G41 D1\n", "G41", r"unsupported word G41 \(cutter radius compensation is "
+                                                          r"not done here: give CAM's compensated toolpath \(G40\)\)$"),
+    ("G28", PREAMBLE + "G28\n", "G28", r"unsupported word G28 \(the G28 position is not known on this machine"),
+    ("canned cycle", PREAMBLE + "G81 X1 Y1 Z-1 R1\n", "G81", r"unsupported word G81 \(canned cycles \(drilling\)"),
+    ("G10", PREAMBLE + "G10 L2 P1 X0\n", "G10", r"unsupported word G10 \(offsets set from the program: give work "
+                                                 r"offsets in the job \(gcode.work_offsets\)\)$"),
+    ("unknown M code", PREAMBLE + "M99\n", "M99", r"unsupported word M99 \(an unknown M code\)$"),
+    ("P on a line move", PREAMBLE + "G1 X110 P5 F600\n", "P5", r"P5: P belongs to G4 \(seconds\), G64"),
+    ("Q without G64", PREAMBLE + "G1 X110 Q5 F600\n", "Q5", r"Q5: Q belongs to G64 \(merge tolerance\)$"),
+    ("G64 Q without P", PREAMBLE + "G64 Q0.01\n", "G64", r"G64 Q0.01 needs its P \(the blend tolerance\) too$"),
+    ("D without compensation", PREAMBLE + "D1\n", "D1", r"D1: D belongs to G41 / G42, which are not done here$"),
+    ("work offset not given", PREAMBLE + "G55\n", "G55", r"G55 has no work offset: give it in the job as "
+                                                         r"gcode.work_offsets.G55: \[x, y\] \(m\)$"),
+    ("G53 incremental", PREAMBLE + "G91 G53 G0 X1\n", "G53", r"G53 moves in machine coordinates with G0 or G1 and G90 only$"),
+    ("fractional tool", PREAMBLE + "T1.5\n", "T1.5", r"T1.5: a tool number is a whole number >= 0$"),
+    ("arc turns", PREAMBLE + "G3 X120 Y500 I10 P0 F600\n", "P0", r"G3 P0: P is the number of turns, a whole number 1..100$"),
     ("decimal G code", PREAMBLE + "G90.1\n", "G90.1", r"unsupported word G90.1 \(I J are always incremental\)$"),
     ("inverse-time feed", "G93\n" + PREAMBLE, "G93", r"unsupported word G93 \(inverse-time feed"),
-    ("program number", "O1000\n" + PREAMBLE, "O1000", r"unsupported word O1000 \(subroutines\)$"),
-    ("parameter", PREAMBLE + "#1 = 5\n", "#1", r"cannot read '#1=5': a word is a letter and a number"),
+    ("program number", "O1000\n" + PREAMBLE, "O1000", r"unsupported word O1000 \(subroutines and control flow"),
+    ("parameter", PREAMBLE + "#1 = 5\n", "#1", r"cannot read '#1=5': parameters \(#\) and expressions \(\[ \]\) are not read"),
+    ("expression", PREAMBLE + "G1 X[1+2] F600\n", "X[", r"cannot read 'X\[1\+2\]F600': parameters \(#\) and expressions"),
     ("malformed number", PREAMBLE + "G1 X1.2.3 F600\n", "X1.2.3", r"cannot read '\.3F600'"),
     ("letter without number", PREAMBLE + "G1 X F600\n", "G1 X F", r"word X has no number$"),
     ("unclosed comment", PREAMBLE + "G1 X110 F600 (slot\n", "(slot", r"comment '\(' is not closed on its line$"),
     ("arc without centre", PREAMBLE + "G2 X120 Y500 F600\n", "G2 X120",
      r"G2 needs its centre: the offset I and/or J, or the radius R$"),
     ("arc end off its circle", PREAMBLE + "G2 X120 Y510 I10 F600\n", "G2 X120",
-     r"G2 end is 14\.1421 mm from the centre but the start is 10 mm from it: the end is not on the arc's circle$"),
-    ("arc end two micrometres off", PREAMBLE + "G3 X120.002 Y500 I10 F600\n", "G3",
-     r"G3 end is 10\.002 mm from the centre but the start is 10 mm from it"),
+     r"G2 end is 14\.1421 mm from the centre but the start is 10 mm from it: 4\.142 mm apart, more than "
+     r"LinuxCNC's 0\.02828 mm \(or 0\.1 % of the radius\)$"),
+    ("arc end just past LinuxCNC's tolerance", PREAMBLE + "G3 X120.0284 Y500 I10 F600\n", "G3",
+     r"G3 end is 10\.0284 mm from the centre but the start is 10 mm from it"),
     ("arc centre at its start", PREAMBLE + "G3 X120 Y500 I0 J0 F600\n", "G3",
-     r"G3's centre is its start point: an arc needs a radius$"),
-    ("arc without end point", PREAMBLE + "G2 I10 F600\n", "G2 I10", r"G2 needs its end point X and/or Y"),
+     r"G3's centre is its start or end point: an arc needs a radius$"),
+    ("arc without end point", PREAMBLE + "G2 F600\n", "G2 F600", r"G2 needs its end point X and/or Y, or I and J"),
+    ("R arc without end point", PREAMBLE + "G2 R10 F600\n", "G2 R10", r"G2 R10 needs its end point X and/or Y"),
     ("radius too small", PREAMBLE + "G2 X140 Y500 R10 F600\n", "R10",
      r"R10 is too small to reach the end point, 40 mm away$"),
     ("radius full circle", PREAMBLE + "G2 X100 Y500 R10 F600\n", "R10",

@@ -43,10 +43,10 @@ def collinear_program(count: int, length_mm: float, feed_mm_min: float, mode: st
     return "\n".join(lines) + "\nM2\n"
 
 
-def zigzag_program(count: int, feed_mm_min: float) -> str:
-    """A raster of short lines with real corners: the worst case for blending."""
+def wavy_program(count: int, feed_mm_min: float) -> str:
+    """0.5 mm lines, each turning by 11 degrees: every vertex a blend, nothing to merge."""
     lines = ["G21 G90", "G0 X0 Y0", f"F{feed_mm_min:g}"]
-    lines += [f"G1 X{0.5 * (i + 1):.3f} Y{(i % 2) * 0.3:.3f}" for i in range(count)]
+    lines += [f"G1 X{0.5 * (i + 1):.3f} Y{(i % 2) * 0.1:.3f}" for i in range(count)]
     return "\n".join(lines) + "\nM2\n"
 
 
@@ -86,9 +86,9 @@ def main() -> None:
     print("baseline, every corner an exact stop (G61):")
     print(row("circle 0.2 m, 360 chords, F3000, G61", measure(circle_program(360, 3000, "G61"), machine)))
     print(row("2000 collinear G1 over 10 mm, G61", measure(collinear_program(2000, 10.0, 3000, "G61"), machine)))
-    print("cost against length (zigzag raster, a corner at every line, and a circle of chords):")
+    print("cost against length (a blend at every vertex; a circle of chords, mostly merged):")
     for count in (25_000, 50_000, 100_000, 200_000):
-        print(row(f"zigzag {count}", measure(zigzag_program(count, 3000), machine)))
+        print(row(f"wavy 0.5 mm lines, {count}, F6000", measure(wavy_program(count, 6000), machine)))
     for count in (25_000, 50_000, 100_000, 200_000):
         print(row(f"circle 0.2 m, {count} chords", measure(circle_program(count, 3000), machine)))
     print(f"peak memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")

@@ -17,26 +17,14 @@ The job's section is either
 
 with an optional `rapid_feed` (m/s, default 0.1): the feed of G0 moves.
 
-What a program may say, all in the XY plane of the table frame:
-
-- G0 (rapid, at `rapid_feed`), G1 (line), G2 / G3 (clockwise / counter-clockwise arc)
-  with X Y (the end point) and either I J (the centre, always incremental from the
-  arc's start) or R (the radius: R > 0 the arc of at most 180 degrees, R < 0 the longer
-  one; R cannot make a full circle, I J can: end point = start point).
-- F: the feed in units per minute (G94, the only feed mode), kept until the next F.
-- G20 (inch) / G21 (mm, the default), G90 (absolute, the default) / G91 (incremental X Y).
-- G17 (XY plane), G40 (cutter compensation off) and G94 are accepted because they
-  state what is always so here; G-code preambles carry them.
-- M2 / M30 end the program: nothing after that line is read.
-- N line numbers are ignored (errors name the line of the file), so are `%` lines,
-  blank lines and comments, `( ... )` and from `;` to the end of the line. Letters may
-  be either case and spaces may stand anywhere, as in RS274NGC (`G1X10` = `g1 x 10`).
-
-Modal words stay in force from line to line as in real G-code: a line with only X Y
-moves in the last motion mode. Everything else is refused, naming the word: Z and
-other axes, G18 / G19, dwell, cutter compensation, spindle, coolant, tools, pauses,
-parameters and expressions, a G2 / G3 without I J or R or without X Y, an arc whose
-end is more than 1e-6 m off the circle through its start, a G1 / G2 / G3 before any F.
+What a program may say is the table in the README ("Writing a job"): the words of 2-D
+machining programs, each with its meaning on this machine (moves and arcs in XY as
+LinuxCNC reads them, Z as the tool engaged or not against the machine's `engage_z`,
+spindle, coolant, dwell, pauses, tools, work offsets, G53, G61 / G64 P Q), or refused with
+the reason in one line (other planes, cutter compensation, canned cycles, stored
+positions, parameters and expressions, subroutines, other axes). Modal words stay in
+force from line to line as in real G-code. Spindle, coolant, engage, dwell, pause and
+tool-change words become `ToolEvent`s at the joint of the path where they happen.
 
 Choices made here, which a reader of the program needs to know:
 
@@ -50,9 +38,9 @@ Choices made here, which a reader of the program needs to know:
   first G0 target works. A program with no move at all is refused.
 - A unit change (G20 / G21) applies to every number on its own line, and an F keeps
   its speed in m/s across later unit changes (write a new F to mean the new units).
-- An arc's radius is the distance from its start to its centre; after it, the tool is
-  at the programmed end point (at most 1e-6 m from the arc's own end), where the next
-  move starts.
+- An arc's radius is the distance from its start to its centre; an end off that circle
+  (within LinuxCNC's tolerance) makes the radius change linearly to the end's, so the
+  arc ends exactly at the programmed point, where the next move starts.
 """
 
 from __future__ import annotations
@@ -67,9 +55,9 @@ from pathlib import Path as FilePath
 
 import yaml
 
-from orthoglide.config.limits import MAX_MAGNITUDE
+from orthoglide.config.limits import MAX_JOB_DURATION, MAX_MAGNITUDE
 from orthoglide.config.yamlfile import ConfigError, Section, read_text
-from orthoglide.model.path import Arc, Line, Segment
+from orthoglide.model.path import EXACT_STOP, Arc, Blend, Line, Segment, ToolEvent
 from orthoglide.model.profile import PathLimits
 
 log = logging.getLogger(__name__)
@@ -77,37 +65,60 @@ log = logging.getLogger(__name__)
 Fail = Callable[[str], ConfigError]     # the error about the line being read, with this message
 
 DEFAULT_RAPID_FEED = 0.1            # m/s, the feed of G0 moves
-ARC_END_TOLERANCE_MM = 1e-3         # 1e-6 m: how far an arc's end may be off its circle
 MIN_MOVE_MM = 1e-6                  # 1e-9 m: a G0 / G1 shorter than this is skipped
 MILLIMETRES_PER_UNIT = {"mm": 1.0, "in": 25.4}
+# LinuxCNC's arc tolerances (interp_internal.hh), in the program's units: an I J arc's end
+# may be off its start's circle by SPIRAL (any amount up to 100 SPIRAL when that is at most
+# 0.1 % of the radius); an R arc's chord may exceed its diameter by RADIUS_TOLERANCE.
+SPIRAL_TOLERANCE = {"mm": 2 * 0.01 * math.sqrt(2), "in": 2 * 0.001 * math.sqrt(2)}
+SPIRAL_RELATIVE_TOLERANCE = 0.001
+RADIUS_TOLERANCE = {"mm": 0.00005 * 25.4, "in": 0.00005}
 
 # The G codes read here, by number: (modal group, setting). Two codes of one group
 # on one line are refused, as in RS274NGC.
 G_CODES = {
     0: ("motion mode", 0), 1: ("motion mode", 1), 2: ("motion mode", 2), 3: ("motion mode", 3),
+    80: ("motion mode", None),
+    4: ("non-modal", "dwell"), 53: ("non-modal", "machine coordinates"),
     17: ("plane", "XY"),
     20: ("units", "in"), 21: ("units", "mm"),
     40: ("cutter compensation", "off"),
+    43: ("tool length offset", "on"), 49: ("tool length offset", "off"),
+    54: ("coordinate system", "G54"), 55: ("coordinate system", "G55"), 56: ("coordinate system", "G56"),
+    57: ("coordinate system", "G57"), 58: ("coordinate system", "G58"), 59: ("coordinate system", "G59"),
+    61: ("path control", "exact path"), 61.1: ("path control", "exact stop"), 64: ("path control", "blend"),
     90: ("distance mode", "absolute"), 91: ("distance mode", "incremental"),
     94: ("feed mode", "units per minute"),
 }
 MOTION_NAMES = {0: "G0", 1: "G1", 2: "G2", 3: "G3"}
+# M codes, by number: (modal group, the tool event they make or None)
+M_CODES = {
+    0: ("stopping", "pause"), 1: ("stopping", "optional_pause"), 2: ("stopping", "end"), 30: ("stopping", "end"),
+    3: ("spindle", "spindle_cw"), 4: ("spindle", "spindle_ccw"), 5: ("spindle", "spindle_stop"),
+    6: ("tool change", "tool_change"),
+    7: ("coolant", "coolant_mist"), 8: ("coolant", "coolant_flood"), 9: ("coolant", "coolant_off"),
+}
 PROGRAM_END = {"M2", "M30"}
-VALUE_LETTERS = "XYIJRFN"           # letters that carry a value, at most once a line
+VALUE_LETTERS = "XYZIJRFNPQSTHD"    # letters that carry a value, at most once a line
 
-# Why a word is refused, by code (G4, M3) or by letter (Z): said after the word.
+# Why a word is refused, by code (G18) or by letter (A): said after the word.
 REFUSED = {
-    "G4": "dwell", "G18": "only the XY plane, G17", "G19": "only the XY plane, G17",
-    "G41": "cutter compensation", "G42": "cutter compensation", "G43": "tool length offset",
-    "G93": "inverse-time feed: F is in units per minute (G94)", "G95": "feed per revolution",
-    "G53": "machine coordinates", "G54": "work offsets", "G92": "coordinate offsets",
+    "G18": "only the XY plane, G17: this machine moves in XY", "G19": "only the XY plane, G17: this machine moves in XY",
+    "G41": "cutter radius compensation is not done here: give CAM's compensated toolpath (G40)",
+    "G42": "cutter radius compensation is not done here: give CAM's compensated toolpath (G40)",
+    "G41.1": "cutter radius compensation is not done here", "G42.1": "cutter radius compensation is not done here",
+    "G28": "the G28 position is not known on this machine: give the move to it (G53 G0 X Y)",
+    "G30": "the G30 position is not known on this machine: give the move to it (G53 G0 X Y)",
+    "G93": "inverse-time feed: F is in units per minute (G94)", "G95": "feed per revolution: F is in units per minute",
+    "G92": "coordinate offsets from the program: give work offsets in the job (gcode.work_offsets)",
+    "G10": "offsets set from the program: give work offsets in the job (gcode.work_offsets)",
     "G90.1": "I J are always incremental", "G91.1": "I J are always incremental",
-    "M0": "program pause", "M1": "optional pause", "M3": "spindle", "M4": "spindle", "M5": "spindle",
-    "M6": "tool change", "M7": "coolant", "M8": "coolant", "M9": "coolant",
-    "Z": "the path is in the XY plane", "K": "arcs are in the XY plane: use I and J",
+    "G81": "canned cycles (drilling) are not done here", "G82": "canned cycles (drilling) are not done here",
+    "G83": "canned cycles (drilling) are not done here", "G73": "canned cycles (drilling) are not done here",
+    "G33": "spindle-synchronised motion", "G38.2": "probing",
+    "K": "arcs are in the XY plane: use I and J",
     "A": "rotary axis", "B": "rotary axis", "C": "rotary axis",
-    "U": "axis", "V": "axis", "W": "axis",
-    "T": "tool selection", "S": "spindle speed", "P": "no word takes a P here", "O": "subroutines",
+    "U": "axis", "V": "axis", "W": "axis", "O": "subroutines and control flow (O words) are not read here",
 }
 
 _WORD = re.compile(r"([A-Z])([+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+))")
@@ -131,21 +142,49 @@ class Word:
 class _State:
     """What stays in force from line to line."""
 
-    position: tuple[float, float] | None    # mm, table frame; None until the start is known
+    position: tuple[float, float] | None    # mm, part (machine) coordinates; None until the start is known
+    offsets: dict[str, tuple[float, float]]  # mm, the work offsets G54..G59 the job gives
+    engage_z: float                          # mm: Z at or below it is the tool cutting
     motion: int | None = None               # 0..3, the last motion code
     units: str = "mm"
     incremental: bool = False
     feed: float | None = None               # m/s, from the last F
+    system: str = "G54"
+    z: float | None = None                  # mm, program Z; None until given
+    blend: Blend | None = None              # G61 / G64 P Q in force; None: the machine's default
+    spindle: str | None = None              # "spindle_cw" / "spindle_ccw" while on
+    speed: float | None = None              # rev/min, from the last S
+    coolant: bool = False
+    tool: float | None = None               # from the last T
+    length_offset: bool = False             # G43 in force
+    pending_retract: bool = False           # the line's move retracts the tool: an event after it
+    pending_pause: str | None = None        # the line's M0 / M1: an event after its move
+
+
+@dataclass(frozen=True)
+class Program:
+    """A program read: its segments and the tool events at their joints."""
+
+    segments: tuple[Segment, ...]
+    events: tuple[ToolEvent, ...]
 
 
 def read_gcode_section(section: Section, start: tuple[float, float] | None,
-                       limits: PathLimits) -> tuple[Segment, ...]:
-    """The segments of a job's `gcode:` section; raises `ConfigError` on any mistake.
+                       limits: PathLimits, engage_z: float = 0.0) -> Program:
+    """The program of a job's `gcode:` section; raises `ConfigError` on any mistake.
 
     `limits` is part of the interface the job's segment readers share; G-code gives
-    every feed itself (F), so it is not needed here.
+    every feed itself (F), so it is not needed here. `engage_z` (m) is the machine's.
     """
     rapid_feed = section.number("rapid_feed", DEFAULT_RAPID_FEED, above=0.0, unit="m/s")
+    offsets = {}
+    if "work_offsets" in section:
+        table = section.section("work_offsets")
+        for name in ("G54", "G55", "G56", "G57", "G58", "G59"):
+            if name in table:
+                x, y = table.vector(name, 2)
+                offsets[name] = (x * 1000.0, y * 1000.0)
+        table.done()
     if "file" in section and "program" in section:
         raise section.error("program", "give either file or program, not both")
     if "file" in section:
@@ -162,15 +201,25 @@ def read_gcode_section(section: Section, start: tuple[float, float] | None,
     else:
         raise section.here_error("give the program as 'file: NAME' or inline as 'program: |'")
     section.done()
-    return read_gcode(text, start, rapid_feed, file=file, first_line=first_line)
+    return read_program(text, start, rapid_feed, file=file, first_line=first_line, offsets=offsets,
+                        engage_z=engage_z)
 
 
 def read_gcode(text: str, start: tuple[float, float] | None, rapid_feed: float = DEFAULT_RAPID_FEED,
-               *, file: str = "<program>", first_line: int = 1) -> tuple[Segment, ...]:
-    """The segments of a G-code program; line i of `text` (0-based) is reported as
-    line `first_line + i` of `file`."""
-    state = _State(None if start is None else (float(start[0]) * 1000.0, float(start[1]) * 1000.0))
+               **options) -> tuple[Segment, ...]:
+    """The segments of a G-code program (see `read_program`)."""
+    return read_program(text, start, rapid_feed, **options).segments
+
+
+def read_program(text: str, start: tuple[float, float] | None, rapid_feed: float = DEFAULT_RAPID_FEED, *,
+                 file: str = "<program>", first_line: int = 1, offsets: dict | None = None,
+                 engage_z: float = 0.0) -> Program:
+    """The segments and tool events of a G-code program; line i of `text` (0-based) is
+    reported as line `first_line + i` of `file`. `offsets`: mm, by G54..G59; `engage_z`: m."""
+    state = _State(None if start is None else (float(start[0]) * 1000.0, float(start[1]) * 1000.0),
+                   {"G54": (0.0, 0.0), **(offsets or {})}, engage_z * 1000.0)
     segments: list[Segment] = []
+    events: list[ToolEvent] = []
     lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
     if len(lines) > 1 and lines[-1] == "":
         lines.pop()                     # the newline that ends the last line starts none
@@ -179,20 +228,33 @@ def read_gcode(text: str, start: tuple[float, float] | None, rapid_feed: float =
     def fail(message: str) -> ConfigError:
         return ConfigError(file, line_number, "gcode", message)
 
+    def event(kind: str, value: float | None = None, hold: float = 0.0) -> None:
+        events.append(ToolEvent(len(segments), kind, value, hold, line_number))
+
     for index, raw in enumerate(lines):
         line_number = first_line + index
         words, ended = _words(raw, fail)
-        segment = _execute(words, state, rapid_feed, fail)
+        segment = _execute(words, state, rapid_feed, fail, event, segments)
         if segment is not None:
             segments.append(segment)
+        if state.pending_retract:
+            event("retract")
+            state.pending_retract = False
+        if state.pending_pause:
+            event(state.pending_pause)
+            state.pending_pause = None
         if ended:
+            if state.spindle:
+                event("spindle_stop")
+            if state.coolant:
+                event("coolant_off")
             break
     if not segments:
         raise ConfigError(file, line_number, "gcode",
                           "the program makes no move: it needs a G1, G2 or G3 "
                           "(or a G0 after the start point)")
-    log.debug("%s: %d segments from G-code", file, len(segments))
-    return tuple(segments)
+    log.debug("%s: %d segments and %d tool events from G-code", file, len(segments), len(events))
+    return Program(tuple(segments), tuple(events))
 
 
 def _millimetres(word: Word, units: str) -> float:
@@ -245,8 +307,8 @@ def _words(raw: str, fail: Fail) -> tuple[list[Word], bool]:
             rest = text[position:]
             if "A" <= rest[0] <= "Z" and rest[1:2] not in ("#", "["):
                 raise fail(f"word {rest[0]} has no number")
-            raise fail(f"cannot read '{rest}': a word is a letter and a number, e.g. X12.5 "
-                       "(no parameters or expressions)")
+            raise fail(f"cannot read '{rest}': parameters (#) and expressions ([ ]) are not read here, "
+                       "a word is a letter and a number, e.g. X12.5")
         value = float(match[2])
         if not abs(value) <= MAX_MAGNITUDE:
             raise fail(f"word {match[1]} has a number beyond +-{MAX_MAGNITUDE:g}")
@@ -254,69 +316,168 @@ def _words(raw: str, fail: Fail) -> tuple[list[Word], bool]:
         position = match.end()
     ended = False
     for word in words:
-        if word.letter == "M" and word.code in PROGRAM_END:
-            ended = True
+        if word.letter == "M" and word.value in M_CODES:
+            ended = ended or word.code in PROGRAM_END
         elif word.letter == "G" and word.value in G_CODES:
             continue
-        elif word.letter not in VALUE_LETTERS:
+        elif word.letter not in VALUE_LETTERS or word.letter in "GM":
             why = REFUSED.get(word.code) or REFUSED.get(word.letter)
-            raise fail(f"unsupported word {word.text}" + (f" ({why})" if why else ""))
+            default = "an unknown G code" if word.letter == "G" else "an unknown M code" if word.letter == "M" else None
+            raise fail(f"unsupported word {word.text}" + (f" ({why or default})" if why or default else ""))
     return words, ended
 
 
 # -- one line's words into a move ------------------------------------------------------------
 
-def _execute(words: list[Word], state: _State, rapid_feed: float, fail: Fail) -> Segment | None:
-    """Apply one line to the modal state; the segment it moves along, if any."""
+def _execute(words: list[Word], state: _State, rapid_feed: float, fail: Fail, event,
+             segments: list[Segment]) -> Segment | None:
+    """Apply one line to the modal state, in RS274NGC's order of execution: F, S, T, M6,
+    M3-M5, M7-M9, G4, the modes, the move, M0 / M1. Tool events go to `event` (at the
+    joint before this line's move); the segment it moves along, if any."""
     modes: dict[str, tuple[Word, object]] = {}
     values: dict[str, Word] = {}
+    m_words: dict[str, tuple[Word, str]] = {}
     for word in words:
         if word.letter == "G":
             group, setting = G_CODES[word.value]
             if group in modes:
                 raise fail(f"{modes[group][0].text} and {word.text} on one line: both set the {group}")
             modes[group] = (word, setting)
-        elif word.letter in VALUE_LETTERS:
+        elif word.letter == "M":
+            group, kind = M_CODES[word.value]
+            if group in m_words:
+                raise fail(f"{m_words[group][0].text} and {word.text} on one line: both set the {group}")
+            m_words[group] = (word, kind)
+        else:
             if word.letter in values:
                 raise fail(f"{values[word.letter].text} and {word.text} on one line: "
                            f"{word.letter} may be given once")
             values[word.letter] = word
+    non_modal = modes.get("non-modal", (None, None))[1]
+    path_control = modes.get("path control", (None, None))[1]
+    motion_word = modes.get("motion mode")
+    arc_motion = (motion_word[1] if motion_word else state.motion) in (2, 3)
+    for letter, allowed, where in (("P", non_modal == "dwell" or path_control == "blend" or arc_motion,
+                                    "G4 (seconds), G64 (tolerance) or G2 / G3 (turns)"),
+                                   ("Q", path_control == "blend", "G64 (merge tolerance)"),
+                                   ("H", "tool length offset" in modes, "G43 (tool length offset)"),
+                                   ("D", False, "G41 / G42, which are not done here")):
+        if letter in values and not allowed:
+            raise fail(f"{values[letter].text}: {letter} belongs to {where}")
 
     if "units" in modes:
         state.units = modes["units"][1]
-    if "distance mode" in modes:
-        state.incremental = modes["distance mode"][1] == "incremental"
     if "F" in values:
         if not values["F"].value > 0:
             raise fail(f"{values['F'].text}: the feed must be > 0 ({state.units} per minute)")
         state.feed = _millimetres(values["F"], state.units) / 60_000.0
-    if "motion mode" in modes:
-        state.motion = modes["motion mode"][1]
+    if "S" in values:
+        if values["S"].value < 0:
+            raise fail(f"{values['S'].text}: the spindle speed must be >= 0 rev/min")
+        state.speed = values["S"].value
+        if state.spindle and "spindle" not in m_words:
+            event("spindle_speed", state.speed)
+    if "T" in values:
+        if values["T"].value < 0 or values["T"].value != int(values["T"].value):
+            raise fail(f"{values['T'].text}: a tool number is a whole number >= 0")
+        state.tool = values["T"].value
+    if "tool change" in m_words:
+        event("tool_change", state.tool)
+    if "spindle" in m_words:
+        kind = m_words["spindle"][1]
+        state.spindle = None if kind == "spindle_stop" else kind
+        event(kind, None if kind == "spindle_stop" else state.speed)
+    if "coolant" in m_words:
+        kind = m_words["coolant"][1]
+        state.coolant = kind != "coolant_off"
+        event(kind)
+    if non_modal == "dwell":
+        if "P" not in values or not 0 <= values["P"].value <= MAX_JOB_DURATION:
+            raise fail(f"G4 needs its dwell P in seconds, 0..{MAX_JOB_DURATION:g}")
+        event("dwell", hold=values["P"].value)
+    if "coordinate system" in modes:
+        name = modes["coordinate system"][1]
+        if name not in state.offsets:
+            raise fail(f"{name} has no work offset: give it in the job as gcode.work_offsets.{name}: [x, y] (m)")
+        state.system = name
+    if path_control is not None:
+        state.blend = _path_control(path_control, values, state.units, fail)
+    if "distance mode" in modes:
+        state.incremental = modes["distance mode"][1] == "incremental"
+    if "tool length offset" in modes:
+        state.length_offset = modes["tool length offset"][1] == "on"
+    if motion_word is not None:
+        state.motion = motion_word[1]
 
+    segment = _move(values, modes, state, rapid_feed, fail, event, non_modal == "machine coordinates")
+    if "stopping" in m_words and m_words["stopping"][1] != "end":
+        state.pending_pause = m_words["stopping"][1]
+    return segment
+
+
+def _path_control(mode: str, values: dict[str, Word], units: str, fail: Fail) -> Blend | None:
+    """G61 / G61.1: exact stops; G64 P Q: blend within P, merge within Q (default P)."""
+    if mode != "blend":
+        return EXACT_STOP
+    if "P" not in values:
+        if "Q" in values:
+            raise fail(f"G64 {values['Q'].text} needs its P (the blend tolerance) too")
+        return None
+    tolerance = _millimetres(values["P"], units) / 1000.0
+    merge = _millimetres(values["Q"], units) / 1000.0 if "Q" in values else tolerance
+    if not (0.0 <= tolerance <= 0.01 and 0.0 <= merge <= 0.01):
+        raise fail(f"G64 P and Q are tolerances from 0 to 10 mm, got {values['P'].text}"
+                   + (f" {values['Q'].text}" if "Q" in values else ""))
+    return Blend(tolerance, merge)
+
+
+def _move(values: dict[str, Word], modes: dict, state: _State, rapid_feed: float, fail: Fail, event,
+          machine: bool) -> Segment | None:
+    """The line's move, if it has one; Z changes the tool's engagement (tool events)."""
     axes = [values.get("X"), values.get("Y")]
     arc_words = [values[letter] for letter in "IJR" if letter in values]
+    explicit = modes.get("motion mode")
+    if explicit is not None and explicit[1] is None:        # G80: no motion mode (no canned cycle runs)
+        state.motion = None
+    z_word = values.get("Z")
+    if machine and (state.motion not in (0, 1) or state.incremental):
+        raise fail("G53 moves in machine coordinates with G0 or G1 and G90 only")
+    if z_word is not None:
+        z = (state.z or 0.0) + _millimetres(z_word, state.units) if state.incremental \
+            else _millimetres(z_word, state.units)
+        was = state.z is not None and state.z <= state.engage_z
+        now = z <= state.engage_z
+        state.z = z
+        if now and not was:
+            event("engage")                                  # at the start of the plunge or ramp
+        elif was and not now:
+            state.pending_retract = True                     # at the end of the retract or ramp
     if axes == [None, None]:
-        explicit = modes.get("motion mode")
-        if explicit is not None and explicit[1] in (2, 3):
-            raise fail(f"{explicit[0].text} needs its end point X and/or Y "
-                       "(for a full circle, the start point)")
-        if arc_words:
+        if explicit is not None and explicit[1] in (2, 3) and "R" in values:
+            raise fail(f"{explicit[0].text} {values['R'].text} needs its end point X and/or Y "
+                       "(an R arc cannot be a full circle: give I and J)")
+        if state.motion in (2, 3) and ("I" in values or "J" in values):
+            axes = [None, None]                              # I J alone: a full circle from here
+        elif arc_words:
             raise fail(f"{arc_words[0].text} without an end point: an arc needs X and/or Y")
-        return None
+        elif explicit is not None and explicit[1] in (2, 3) and z_word is None:
+            raise fail(f"{explicit[0].text} needs its end point X and/or Y, or I and J for a full circle")
+        else:
+            return None
     if state.motion is None:
-        first = next(word for word in axes if word is not None)
+        first = next((word for word in axes if word is not None), arc_words[0] if arc_words else None)
         raise fail(f"{first.text} with no motion mode in force: give G0, G1, G2 or G3 first")
     name = MOTION_NAMES[state.motion]
     if arc_words and state.motion in (0, 1):
         raise fail(f"{arc_words[0].text} belongs to an arc, but the motion mode is {name}")
-
+    offset = (0.0, 0.0) if machine else state.offsets[state.system]
     if state.position is None:
-        _set_start(axes, state, name, fail)
+        _set_start(axes, state, name, offset, fail)
         return None
     here = state.position
     target = tuple(here[axis] if word is None
                    else here[axis] + _millimetres(word, state.units) if state.incremental
-                   else _millimetres(word, state.units)
+                   else _millimetres(word, state.units) + offset[axis]
                    for axis, word in enumerate(axes))
     if state.motion == 0:
         feed = rapid_feed
@@ -329,11 +490,11 @@ def _execute(words: list[Word], state: _State, rapid_feed: float, fail: Fail) ->
         if math.dist(here, target) < MIN_MOVE_MM:
             log.debug("skipped a %s that does not move, at (%g, %g) mm", name, *here)
             return None
-        return Line(_metres(here), _metres(target), feed)
-    return _arc(here, target, values, state.motion == 3, state.units, feed, fail)
+        return Line(_metres(here), _metres(target), feed, state.blend)
+    return _arc(here, target, values, state, feed, fail)
 
 
-def _set_start(axes: list[Word | None], state: _State, name: str, fail: Fail) -> None:
+def _set_start(axes: list[Word | None], state: _State, name: str, offset, fail: Fail) -> None:
     """The first move of a job without `start`: an absolute G0 to the start point."""
     if state.motion != 0:
         raise fail(f"{name} is the first move, but the path has no start: begin with G0 to the "
@@ -344,15 +505,23 @@ def _set_start(axes: list[Word | None], state: _State, name: str, fail: Fail) ->
     if None in axes:
         missing = "X" if axes[0] is None else "Y"
         raise fail(f"the first G0 sets the path's start point, so it needs both X and Y; {missing} is missing")
-    state.position = (_millimetres(axes[0], state.units), _millimetres(axes[1], state.units))
+    state.position = (_millimetres(axes[0], state.units) + offset[0], _millimetres(axes[1], state.units) + offset[1])
 
 
-def _arc(start: tuple[float, float], end: tuple[float, float], values: dict[str, Word],
-         counter_clockwise: bool, units: str, feed: float, fail: Fail) -> Arc:
-    """The arc of a G2 / G3 from `start` to `end` (mm), centred by I J or by R."""
+def _arc(start: tuple[float, float], end: tuple[float, float], values: dict[str, Word], state: _State,
+         feed: float, fail: Fail) -> Arc:
+    """The arc of a G2 / G3 from `start` to `end` (mm), centred by I J or by R, read as
+    LinuxCNC reads it: it ends exactly at `end`, turning P times about its centre."""
+    counter_clockwise = state.motion == 3
+    units = state.units
     name = "G3" if counter_clockwise else "G2"
     direction = 1.0 if counter_clockwise else -1.0
     per_unit = MILLIMETRES_PER_UNIT[units]
+    turns = 1
+    if "P" in values:
+        if values["P"].value < 1 or values["P"].value != int(values["P"].value) or values["P"].value > 100:
+            raise fail(f"{name} {values['P'].text}: P is the number of turns, a whole number 1..100")
+        turns = int(values["P"].value)
     chord = math.dist(start, end)
     if "R" in values:
         if "I" in values or "J" in values:
@@ -364,19 +533,24 @@ def _arc(start: tuple[float, float], end: tuple[float, float], values: dict[str,
     else:
         raise fail(f"{name} needs its centre: the offset I and/or J, or the radius R")
     radius = math.dist(start, centre)
-    if radius < MIN_MOVE_MM:
-        raise fail(f"{name}'s centre is its start point: an arc needs a radius")
     end_radius = math.dist(end, centre)
-    if abs(end_radius - radius) > ARC_END_TOLERANCE_MM:
+    if radius < RADIUS_TOLERANCE[units] * per_unit or end_radius < RADIUS_TOLERANCE[units] * per_unit:
+        raise fail(f"{name}'s centre is its start or end point: an arc needs a radius")
+    error = abs(end_radius - radius)
+    spiral = SPIRAL_TOLERANCE[units] * per_unit
+    if error > 100 * spiral or (error > SPIRAL_RELATIVE_TOLERANCE * max(radius, end_radius) and error > spiral):
         raise fail(f"{name} end is {end_radius / per_unit:.6g} {units} from the centre but the start "
-                   f"is {radius / per_unit:.6g} {units} from it: the end is not on the arc's circle")
+                   f"is {radius / per_unit:.6g} {units} from it: {error / per_unit:.4g} {units} apart, more "
+                   f"than LinuxCNC's {spiral / per_unit:.4g} {units} (or 0.1 % of the radius)")
     start_angle = math.atan2(start[1] - centre[1], start[0] - centre[0])
     if chord < MIN_MOVE_MM:
         turn = 2 * math.pi                              # ends where it starts: a full circle
     else:
         end_angle = math.atan2(end[1] - centre[1], end[0] - centre[0])
         turn = ((end_angle - start_angle) * direction) % (2 * math.pi) or 2 * math.pi
-    return Arc(_metres(centre), radius / 1000.0, start_angle, direction * turn, feed)
+    turn += 2 * math.pi * (turns - 1)
+    return Arc(_metres(centre), radius / 1000.0, start_angle, direction * turn, feed,
+               (end_radius - radius) / 1000.0, state.blend)
 
 
 def _centre_from_radius(start, end, radius_word: Word, direction: float, units: str,
@@ -389,7 +563,7 @@ def _centre_from_radius(start, end, radius_word: Word, direction: float, units: 
     if abs(radius) < MIN_MOVE_MM:
         raise fail(f"{radius_word.text}: the radius must not be zero")
     half = chord / 2
-    if half > abs(radius) + ARC_END_TOLERANCE_MM:
+    if half - abs(radius) > RADIUS_TOLERANCE[units] * MILLIMETRES_PER_UNIT[units]:
         raise fail(f"{radius_word.text} is too small to reach the end point, "
                    f"{chord / MILLIMETRES_PER_UNIT[units]:.6g} {units} away")
     height = math.sqrt(max(radius * radius - half * half, 0.0))

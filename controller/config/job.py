@@ -18,7 +18,7 @@ from pathlib import Path as FilePath
 from orthoglide.config.limits import MAX_CYCLES, MAX_JOB_DURATION
 from orthoglide.config.yamlfile import ConfigError, Section, load_section
 from orthoglide.config.machine import Machine, load_machine
-from orthoglide.model.path import Arc, Line, Path, Placement, Segment
+from orthoglide.model.path import Arc, Line, Path, Placement, Segment, ToolEvent
 from orthoglide.model.profile import PathLimits, feed_for_duration
 
 STRATEGIES = ("fixed", "least_norm", "optimal", "global")
@@ -127,17 +127,19 @@ def _circle(section: Section, start: tuple[float, float] | None, limits: PathLim
 _SEGMENT_READERS = {"line": _line, "arc": _arc, "circle": _circle}
 
 
-def _segments(root: Section, limits: PathLimits, cycle_time: float, scale: float) -> tuple[Segment, ...]:
-    """The path as written, in the part's coordinates; a `duration` holds for the placed (scaled) segment."""
+def _segments(root: Section, limits: PathLimits, cycle_time: float, scale: float,
+              engage_z: float = 0.0) -> tuple[tuple[Segment, ...], tuple[ToolEvent, ...]]:
+    """The path as written, in the part's coordinates, and its tool events (G-code only);
+    a `duration` holds for the placed (scaled) segment."""
     start = root.vector("start", 2, None)
     if "gcode" in root:
         if "path" in root:
             raise root.error("gcode", "give either path or gcode, not both")
         from orthoglide.config.gcode import read_gcode_section
-        segments = read_gcode_section(root.section("gcode"), start, limits)
-        _check_duration(segments, limits, cycle_time, scale,
+        program = read_gcode_section(root.section("gcode"), start, limits, engage_z)
+        _check_duration(program.segments, limits, cycle_time, scale,
                         lambda i, message: root.error("gcode", f"move {i + 1}: {message}"))
-        return segments
+        return program.segments, program.events
     segments: list[Segment] = []
     where: list[tuple[int | None, str]] = []
     for index, item, line in root.sequence("path"):
@@ -158,7 +160,7 @@ def _segments(root: Section, limits: PathLimits, cycle_time: float, scale: float
         segments.append(_SEGMENT_READERS[kind](body, here, limits, scale))
         where.append((line, f"path[{index}].{kind}"))
     _check_duration(tuple(segments), limits, cycle_time, scale, lambda i, message: ConfigError(root.file, *where[i], message))
-    return tuple(segments)
+    return tuple(segments), ()
 
 
 def _check_duration(segments: tuple[Segment, ...], limits: PathLimits, cycle_time: float, scale: float,
@@ -228,6 +230,6 @@ def load_job(path: str | FilePath) -> Job:
     limits = PathLimits(machine.motion.max_path_acceleration, machine.motion.max_path_jerk)
     objective = _objective(root)
     placement = _placement(root)
-    segments = _segments(root, limits, machine.motion.cycle_time, placement.scale)
+    segments, events = _segments(root, limits, machine.motion.cycle_time, placement.scale, machine.motion.engage_z)
     root.done()
-    return Job(str(path), machine, strategy, placement.path(Path(segments)), initial, objective, placement)
+    return Job(str(path), machine, strategy, placement.path(Path(segments, events)), initial, objective, placement)

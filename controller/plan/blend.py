@@ -16,8 +16,10 @@ linear in the number of segments:
    (`orthoglide.plan.timelaw.segment_caps`), which is grbl's junction speed.
 
 The tool's distance from the programmed path is then at most the merge's deviation
-plus the blend's; the blend gets what the merge left of P (Q is clamped to P), so the
-whole stays within P, and each blend is checked against it where it is built.
+plus the blend's; the merge may take at most half of P (Q is clamped to P / 2; LinuxCNC's
+Q defaults to P, which would leave nothing to blend with) and the blend gets what the
+merge left, so the whole stays within P, and each blend is checked against it where it
+is built.
 Corners touching an arc, corners sharper than a blend of `MIN_BLEND_RADIUS` allows,
 a P of 0 (G61, G61.1) and every tool event are exact stops.
 """
@@ -105,7 +107,7 @@ def blend_path(path: Path, default: Blend) -> BlendedPath:
 
 def _blend_of(segment: Segment, default: Blend) -> Blend:
     blend = segment.blend or default
-    return Blend(blend.tolerance, min(blend.merge, blend.tolerance))
+    return Blend(blend.tolerance, min(blend.merge, blend.tolerance / 2))
 
 
 def _merge(segments: tuple[Segment, ...], default: Blend,

@@ -20,6 +20,7 @@ from orthoglide.config.limits import MAX_CYCLES
 from orthoglide.drivers.busload import BusLoadError, check_load, csp_payload_sizes, load
 from orthoglide.drivers.drive import csp_configuration
 from orthoglide.model import kinematics as kin
+from orthoglide.model.path import ToolEvent
 from orthoglide.plan.planner import Plan, PlanError, dynamic_problems, plan_job
 from orthoglide.stream import setpoints as sp
 from orthoglide.stream.validate import StreamReport, decode, validate
@@ -86,7 +87,7 @@ def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None)
         name = type(segment).__name__.lower()
         kinds[name] = kinds.get(name, 0) + 1
     report.add("segments", f"{len(job.path.segments)} ({', '.join(f'{n} {k}' for k, n in kinds.items())}), "
-                           f"{len(job.path.corners())} corners (exact stops)")
+                           f"{len(job.path.corners())} corners")
     report.add("path length", f"{job.path.length:.4f} m")
     report.add("strategy", job.strategy)
     try:
@@ -121,8 +122,26 @@ def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None)
     return report
 
 
+def tool_event_cycles(stream: sp.Setpoints) -> list[tuple[int, float, ToolEvent]]:
+    """The plan's tool events at their cycles of the stream (the path follows the plan cycle by cycle)."""
+    return [(stream.path_start + sample, (stream.path_start + sample) * stream.cycle_time, event)
+            for sample, event in stream.plan.events]
+
+
 def _plan_facts(report: PreflightReport, job: Job, plan: Plan) -> None:
     machine = job.machine
+    blended = plan.blended
+    if blended is not None:
+        report.add("look-ahead", f"{blended.blends} corners blended, {blended.exact_stops} exact stops, "
+                                 f"{blended.merged} lines merged; deviation from the programmed path "
+                                 f"{blended.deviation * 1e6:.3f} um at most (blends {blended.blend_deviation * 1e6:.3f} um; "
+                                 f"default tolerance {machine.motion.blend_tolerance * 1e6:g} um)")
+    if plan.events:
+        kinds: dict[str, int] = {}
+        for _, event in plan.events:
+            kinds[event.kind] = kinds.get(event.kind, 0) + 1
+        report.add("tool events", f"{len(plan.events)} at rest ({', '.join(f'{n} {k}' for k, n in kinds.items())}), "
+                                  "logged only: no output is wired")
     report.add("path duration", f"{plan.t[-1]:.3f} s at the job's feeds")
     worst = plan.worst
     report.add("kappa", f"max {plan.kappa[worst]:.4f} at t = {plan.t[worst]:.3f} s "
