@@ -104,3 +104,22 @@ def test_r_arcs_take_linuxcncs_radius_tolerance():
     assert abs(arc.sweep) == pytest.approx(math.pi, abs=1e-9)
     with pytest.raises(ConfigError, match="too small to reach"):
         events("G2 X120.00256 Y500 R10 F600\n")                      # past 2 * 0.00127 mm
+
+
+def test_tool_events_reach_the_plan_at_their_sample_with_the_tool_at_rest_and_the_dwell_held(tmp_path):
+    from orthoglide.config.job import load_job
+    from orthoglide.data import shipped
+    from orthoglide.plan.planner import plan_job
+    (tmp_path / "job.yaml").write_text(
+        f"machine: {shipped('machine.yaml')}\nstrategy: fixed\nstart: [0.1, 0.5]\n"
+        "gcode:\n  program: |\n    G21 G90\n    S9000 M3\n    G1 X110 Y500 F3000\n    G4 P0.5\n"
+        "    G1 X110 Y510\n    M5\n")
+    plan = plan_job(load_job(tmp_path / "job.yaml"))
+    kinds = [(event.kind, sample) for sample, event in plan.events]
+    assert [k for k, _ in kinds] == ["spindle_cw", "dwell", "spindle_stop"]
+    assert kinds[0][1] == 0 and kinds[2][1] == len(plan.t) - 1
+    dwell = kinds[1][1]
+    np.testing.assert_allclose(plan.xy[dwell], (0.11, 0.5), atol=1e-12)
+    still = np.all(np.abs(plan.xy - plan.xy[dwell]) < 1e-12, axis=1)
+    held = int(np.sum(still[dwell:dwell + 600]))
+    assert 500 <= held <= 502                          # 0.5 s of 1 ms cycles at rest, and the arrival
