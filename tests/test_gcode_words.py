@@ -7,7 +7,7 @@ import pytest
 
 from orthoglide.config.gcode import read_program
 from orthoglide.config.yamlfile import ConfigError
-from orthoglide.model.path import EXACT_STOP, Arc, Blend, Line
+from orthoglide.model.path import EXACT_STOP, Blend, Line
 
 START = "G21 G90 G17\nG0 X100 Y500\n"
 

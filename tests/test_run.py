@@ -161,3 +161,21 @@ def test_the_log_is_on_disk_while_the_job_runs(short_job, tmp_path, request):
     assert result.loop.outcome == "completed"
     assert 100 < seen["feedback"] < result.loop.cycles          # rows flushed mid-job, not only at the end
     assert seen["capture"] > 10_000
+
+
+def test_tool_events_are_logged_at_their_cycle(job_files, tmp_path, request):
+    program = "G21 G90\nG0 X100 Y550\nM3 S12000\nG1 X130 F3000\nM8\nG1 Y560\nM9 M5\nM30\n"
+    path = job_files("machine: machine.yaml\nstrategy: optimal\ngcode:\n  program: |\n"
+                     + "".join(f"    {line}\n" for line in program.splitlines()))
+    result = run_with(load_job(path), tmp_path, request)
+    assert result.loop.outcome == "completed"
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    kinds = [e["kind"] for e in summary["tool_events"]]
+    assert kinds[:2] == ["spindle_cw", "coolant_flood"], kinds
+    assert {"coolant_off", "spindle_stop"} <= set(kinds[2:]), kinds
+    assert summary["tool_events"][0]["value"] == 12000
+    cycles = [e["cycle"] for e in summary["tool_events"]]
+    assert cycles == sorted(cycles) and summary["path_start_cycle"] <= cycles[0] < summary["stream_cycles"]
+    events_log = (tmp_path / "events.log").read_text()
+    for event in summary["tool_events"]:
+        assert f"tool event at cycle {event['cycle']}" in events_log

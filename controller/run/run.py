@@ -34,7 +34,7 @@ from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
 from orthoglide.drivers.drive import DriveError, DriveGroup
 from orthoglide.drivers.sim_drive import SimulatedDrives
-from orthoglide.run.checks import check_job
+from orthoglide.run.checks import check_job, tool_event_cycles
 from orthoglide.servo.clock import realtime_restore, realtime_setup
 from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome, ServoLoop, StopRequest
 from orthoglide.servo.runlog import RunLog
@@ -129,6 +129,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
             raise RunRefused(f"from the drives' positions: {'; '.join(problems)}")
         stream, targets = report.stream, report.validation.targets
         runlog.write_setpoints(stream.t, stream.position, targets)
+        summary["tool_events"] = _tool_events(stream)             # logged only: no outputs are wired yet
         runlog.start()                                            # feedback flushed as it comes
         loop = ServoLoop(group, np.concatenate([targets, np.repeat(targets[-1:], HOLD_CYCLES, axis=0)]),
                          machine.motion.cycle_time, _axis_checks(machine), records, stop,
@@ -155,6 +156,16 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     if result.outcome is Outcome.FAULT:
         raise RunFailed(result.reason)
     return RunResult(result, stream, log_dir, stop.signal)
+
+
+def _tool_events(stream: sp.Setpoints) -> list[dict]:
+    """The job's tool events at their cycles, for the summary and events.log."""
+    events = []
+    for cycle, at, event in tool_event_cycles(stream):
+        log.info("tool event at cycle %d (t = %.3f s): %s%s", cycle, at, event.kind,
+                 "" if event.value is None else f" {event.value:g}")
+        events.append({"cycle": cycle, "t": at, "kind": event.kind, "value": event.value, "line": event.line})
+    return events
 
 
 def stop_targets(machine: Machine, stream: sp.Setpoints, row: int) -> np.ndarray:
