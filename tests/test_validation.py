@@ -154,3 +154,18 @@ def test_a_stop_ramp_held_at_a_limit_says_so(job, caplog):
     with caplog.at_level("WARNING", logger="orthoglide.stream.stop"):
         controlled_stop(machine, position, velocity, np.zeros(3))
     assert "the stop ramp reaches a joint limit and is held there" in caplog.text
+
+
+@pytest.mark.parametrize("side", ["min", "max"])
+def test_a_stream_resting_exactly_on_the_end_of_the_travel_is_valid(job, stream, side):
+    """The travel is inclusive in the validation too: a machine at rest on slider A's end passes."""
+    from orthoglide.model import kinematics as kin
+    machine = job.machine
+    position = np.tile([0.0, machine.lower[1] if side == "min" else machine.upper[1], 0.9], (50, 1))
+    plan = dataclasses.replace(stream.plan, t=0.001 * np.arange(50),
+                               xy=kin.forward(machine.geometry, position, stream.plan.assembly))
+    resting = dataclasses.replace(stream, position=position, velocity=np.zeros((50, 3)),
+                                  acceleration=np.zeros((50, 3)), path_start=0, plan=plan)
+    assert np.all(np.isfinite(plan.xy))
+    report = validate(resting, machine)
+    assert report.path_deviation < 1e-9
