@@ -169,3 +169,24 @@ def test_a_stream_resting_exactly_on_the_end_of_the_travel_is_valid(job, stream,
     assert np.all(np.isfinite(plan.xy))
     report = validate(resting, machine)
     assert report.path_deviation < 1e-9
+
+
+def test_a_waypoint_ruckig_cannot_reach_within_the_limits_is_a_stretch_to_plan_slower(job):
+    """A 1 mm step of the table in a moving plan: its waypoints' accelerations are past the limit, Ruckig
+    refuses the segment outright, and the follower says the plan must run slower (it does not sample on)."""
+    plan = plan_job(job)
+    rho = plan.rho.copy()
+    rho[2000:, 0] += 1e-3
+    with pytest.raises(sp.Stretched, match=r"(?s)segment at t = 1.99\d+ s: .*ruckig"):
+        sp.follow(dataclasses.replace(plan, rho=rho), job.machine)
+
+
+def test_the_path_starts_exactly_at_the_plans_first_pose_and_follows_it_from_there(job, stream):
+    plan = stream.plan
+    first = stream.path_start
+    np.testing.assert_array_equal(stream.position[first], plan.rho[0])
+    # within what Ruckig's jerk-limited interpolation allows at a start from rest (tens of nm),
+    # far below the plan's own motion over the first waypoint interval (about a micrometre)
+    np.testing.assert_allclose(stream.position[first:first + 5], plan.rho[:5], atol=2e-7)
+    assert np.abs(plan.rho[5] - plan.rho[0]).max() > 5e-7
+    np.testing.assert_array_equal(stream.velocity[first], 0.0)
