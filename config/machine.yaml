@@ -15,17 +15,24 @@ joints:                               # metres, m/s, m/s^2, m/s^3; each may set 
   slider_a: {min: 0.0, max: 1.5, max_velocity: 2.0, max_acceleration: 20.0, max_jerk: 500.0}
   slider_b: {min: 0.0, max: 1.5, max_velocity: 2.0, max_acceleration: 20.0, max_jerk: 500.0}
 
-drives:                               # CANopen node ids; counts per metre of joint travel
+drives:                               # CANopen node ids; counts per metre of joint travel; each may
+                                      # set eds (its EDS or DCF, relative to this file; default the
+                                      # project's) and fatal_statusword_bits (e.g. [7, 11])
   table:    {node_id: 1, counts_per_meter: 100000000, following_error: 0.002}
   slider_a: {node_id: 2, counts_per_meter: 100000000, following_error: 0.002}
   slider_b: {node_id: 3, counts_per_meter: 100000000, following_error: 0.002}
 
 bus:
-  interface: virtual                  # virtual (in-process, simulated drives) or socketcan
+  interface: virtual                  # virtual (in-process, simulated drives), socketcan, or any
+                                      # python-can interface (pcan, kvaser, ixxat, gs_usb, slcan, ...)
   channel: orthoglide
   bitrate: 1000000
-  load_ceiling: 0.80                  # worst case 74.5 % at 1 Mbit/s, 1 ms, 3 drives: see the README
+  # options: {}                       # more keyword arguments for can.Bus (see the README)
+  load_ceiling: 0.80                  # worst case 74.8 % at 1 Mbit/s, 1 ms, 3 drives: see the README
   heartbeat_period: 0.1               # s, produced by each drive
+  controller_node_id: 127             # the controller's own heartbeat, which each drive consumes:
+  controller_heartbeat_period: 0.1    # s; a drive faults 3 periods after the last one it got
+  nmt_reset: communication            # at bring-up: communication (default), node or none
   feedback_timeout_cycles: 100         # cycles without a TPDO before the job stops (see README)
 
 motion:

@@ -52,6 +52,9 @@ from .pdo import PdoLayout, PdoLayoutError
 logger = logging.getLogger(__name__)
 
 _NOTIFIER_CYCLE = 0.02             # s: longest receive wait, so that close() is prompt
+SEND_RETRY_FRACTION = 0.5          # of a cycle: how long a refused cyclic frame is sent again
+SEND_RETRY_PAUSE = 50e-6           # s between two tries (a frame is 47 to 135 us at 1 Mbit/s)
+SDO_RETRY_PAUSE = 0.005            # s between two tries of an SDO frame the bus refused
 MODE_SWITCH_TIMEOUT = 1.0          # s: longest 0x6061 may take to show CSP (canopen waits 0.5 s)
 NMT_RESETS = {'node': ds.NMT_RESET_NODE, 'communication': ds.NMT_RESET_COMMUNICATION, 'none': None}
 #: What the controller writes to 0x6007 (where the drive has it): a lost controller is a fault.
@@ -68,6 +71,7 @@ class DriveError(Exception):
     def __init__(self, node_id: int, state: str, message: str):
         self.node_id = node_id
         self.state = state
+        self.detail = message
         super().__init__(f"drive {node_id} ({state}): {message}")
 
 
@@ -122,6 +126,30 @@ def watchdog_configuration(controller_node_id: int | None,
             (ds.ERROR_BEHAVIOUR, ds.ERROR_BEHAVIOUR_PRE_OPERATIONAL))
 
 
+def csp_layouts(od: canopen.ObjectDictionary, node_id: int, eds_name: str) -> tuple[PdoLayout, PdoLayout]:
+    """RPDO1's and TPDO1's layouts in a drive's object dictionary; a `DriveError` naming
+    the object, before anything is written, if its EDS cannot do what CSP needs."""
+    missing = [e for e in REQUIRED if not edsfile.has(od, e)]
+    if missing:
+        raise DriveError(node_id, 'NOT CONFIGURED', f"its EDS {eds_name} has no " + ", ".join(
+            f"0x{e.index:04X}:{e.subindex}" for e in missing))
+    if not (edsfile.has(od, ds.INTERPOLATION_PERIOD_VALUE) or edsfile.has(od, ds.COMMUNICATION_CYCLE_PERIOD)):
+        raise DriveError(node_id, 'NOT CONFIGURED', f"its EDS {eds_name} has neither 0x60C2 "
+                         "(interpolation time period) nor 0x1006 (communication cycle period)")
+    if edsfile.has(od, ds.SUPPORTED_DRIVE_MODES):
+        _check_modes(node_id, 'NOT CONFIGURED', edsfile.value(od, ds.SUPPORTED_DRIVE_MODES), f"its EDS {eds_name}")
+    try:
+        return PdoLayout.of(od, ds.RPDO1_MAPPING), PdoLayout.of(od, ds.TPDO1_MAPPING)
+    except PdoLayoutError as exc:
+        raise DriveError(node_id, 'NOT CONFIGURED', f"its EDS {eds_name}: {exc}") from None
+
+
+def _check_modes(node_id: int, state: str, modes: int, where: str) -> None:
+    if not modes >> (ds.MODE_CYCLIC_SYNCHRONOUS_POSITION - 1) & 1:
+        raise DriveError(node_id, state, f"{where} says supported drive modes (0x6502) = 0x{modes:08X}: "
+                         "no Cyclic Synchronous Position (bit 7)")
+
+
 class Cia402Drive:
     """One CiA 402 drive in Cyclic Synchronous Position mode, set up by NMT and SDO."""
 
@@ -140,7 +168,7 @@ class Cia402Drive:
         writes = (csp_configuration(node_id, cycle_time, heartbeat_period, following_error_window)
                   + watchdog_configuration(controller_node_id, consumer_time))
         self.configuration = tuple((e, v) for e, v in writes if edsfile.has(self.od, e) or e in REQUIRED)
-        self.rpdo_layout, self.tpdo_layout = self._layouts()
+        self.rpdo_layout, self.tpdo_layout = csp_layouts(self.od, node_id, self.eds_name)
         self.timeout = timeout
         self.boot_timeout = boot_timeout
         self.mode_timeout = mode_timeout
@@ -152,28 +180,6 @@ class Cia402Drive:
     def _on_heartbeat(self, nmt_state: int) -> None:
         if nmt_state == ds.NMT_INITIALISING:
             self._booted.set()
-
-    def _layouts(self) -> tuple[PdoLayout, PdoLayout]:
-        """Refuse, before anything is written, a drive whose EDS cannot do what CSP needs."""
-        missing = [e for e in REQUIRED if not edsfile.has(self.od, e)]
-        if missing:
-            raise DriveError(self.id, 'NOT CONFIGURED', f"its EDS {self.eds_name} has no " + ", ".join(
-                f"0x{e.index:04X}:{e.subindex}" for e in missing))
-        if not (edsfile.has(self.od, ds.INTERPOLATION_PERIOD_VALUE) or edsfile.has(self.od, ds.COMMUNICATION_CYCLE_PERIOD)):
-            raise DriveError(self.id, 'NOT CONFIGURED', f"its EDS {self.eds_name} has neither 0x60C2 "
-                             "(interpolation time period) nor 0x1006 (communication cycle period)")
-        if edsfile.has(self.od, ds.SUPPORTED_DRIVE_MODES):
-            self._check_modes(edsfile.value(self.od, ds.SUPPORTED_DRIVE_MODES), f"its EDS {self.eds_name}")
-        try:
-            return PdoLayout.of(self.od, ds.RPDO1_MAPPING), PdoLayout.of(self.od, ds.TPDO1_MAPPING)
-        except PdoLayoutError as exc:
-            raise DriveError(self.id, 'NOT CONFIGURED', f"its EDS {self.eds_name}: {exc}") from None
-
-    def _check_modes(self, modes: int, where: str) -> None:
-        if not modes >> (ds.MODE_CYCLIC_SYNCHRONOUS_POSITION - 1) & 1:
-            raise DriveError(self.id, self.known_state if where.startswith("0x") else 'NOT CONFIGURED',
-                             f"{where} says supported drive modes (0x6502) = 0x{modes:08X}: "
-                             "no Cyclic Synchronous Position (bit 7)")
 
     def has(self, entry: ds.Entry) -> bool:
         """Whether the drive has this object (by its EDS)."""
@@ -187,7 +193,7 @@ class Cia402Drive:
             self.enter_pre_operational()
             self._booted.set()
             return
-        self.node.nmt.send_command(self.nmt_reset)
+        self._nmt(self.nmt_reset)
         self.known_state = 'RESETTING'
 
     def wait_for_boot(self) -> None:
@@ -198,29 +204,47 @@ class Cia402Drive:
 
     def start(self) -> None:
         """NMT start: PDOs flow from the next SYNC."""
-        self.node.nmt.send_command(ds.NMT_START)
+        self._nmt(ds.NMT_START)
 
     def enter_pre_operational(self) -> None:
         """NMT enter pre-operational: PDOs stop, SDO still answers."""
-        self.node.nmt.send_command(ds.NMT_ENTER_PRE_OPERATIONAL)
+        self._nmt(ds.NMT_ENTER_PRE_OPERATIONAL)
+
+    def _nmt(self, command: int) -> None:
+        try:
+            self.node.nmt.send_command(command)
+        except can.CanError as exc:
+            raise DriveError(self.id, self.known_state, f"NMT command 0x{command:02X} not sent: {exc}") from exc
 
     # ------------------------------------------------------------ SDO
     def read(self, entry: ds.Entry) -> int:
         variable = self.node.object_dictionary.get_variable(entry.index, entry.subindex)
         try:
-            return variable.decode_raw(self.node.sdo.upload(entry.index, entry.subindex))
-        except (SdoAbortedError, SdoCommunicationError) as exc:
+            return variable.decode_raw(self._sdo(self.node.sdo.upload, entry.index, entry.subindex))
+        except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
             raise DriveError(self.id, self.known_state,
                              f"SDO read of 0x{entry.index:04X}:{entry.subindex} failed: {exc}") from exc
 
     def write(self, entry: ds.Entry, value: int) -> None:
         variable = self.node.object_dictionary.get_variable(entry.index, entry.subindex)
         try:
-            self.node.sdo.download(entry.index, entry.subindex, variable.encode_raw(value))
-        except (SdoAbortedError, SdoCommunicationError) as exc:
+            self._sdo(self.node.sdo.download, entry.index, entry.subindex, variable.encode_raw(value))
+        except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
             raise DriveError(self.id, self.known_state,
                              f"SDO write of 0x{entry.index:04X}:{entry.subindex} = 0x{value & 0xFFFFFFFF:X} "
                              f"refused: {exc}") from exc
+
+    def _sdo(self, transfer, *args):
+        """An SDO transfer, sent again while the bus refuses its frame (a full transmit queue),
+        for `timeout` at most: a quick stop after a burst of refusals still gets through."""
+        deadline = time.monotonic() + self.timeout
+        while True:
+            try:
+                return transfer(*args)
+            except can.CanError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(SDO_RETRY_PAUSE)
 
     def configure(self) -> None:
         """Check that the node is a CSP servo, then configure it (NMT pre-operational).
@@ -235,7 +259,7 @@ class Cia402Drive:
         if device_type & 0xFFFF != ds.DEVICE_PROFILE_DRIVES:
             raise DriveError(self.id, self.known_state,
                              f"device type 0x{device_type:08X} is not a CiA 402 drive")
-        self._check_modes(self.read(ds.SUPPORTED_DRIVE_MODES), "0x6502 read from the drive")
+        _check_modes(self.id, self.known_state, self.read(ds.SUPPORTED_DRIVE_MODES), "0x6502 read from the drive")
         logger.info("drive %d: vendor 0x%08X product 0x%08X", self.id,
                     self.read(ds.VENDOR_ID) if self.has(ds.VENDOR_ID) else 0,
                     self.read(ds.PRODUCT_CODE) if self.has(ds.PRODUCT_CODE) else 0)
@@ -363,6 +387,8 @@ class DriveGroup:
                 raise DriveError(drive.id, 'NOT CONFIGURED', "its EDS types the CSP objects differently "
                                  f"from drive {self.drives[0].id}'s")
         self._heartbeat: canopen.network.PeriodicMessageTask | None = None
+        self._retry_until = 0.0
+        self.send_retries = 0           # cyclic frames sent again after the bus refused them
         self.feedback = Feedback(self.node_ids, self.tpdo_layout)
         self.faults = Faults(self.node_ids, HEARTBEAT_TIMEOUT_PERIODS * heartbeat_period)
         self.sync = frames.sync_message()
@@ -469,11 +495,39 @@ class DriveGroup:
         self._streams = self.streams(target_positions, controlword)
 
     def send_cycle(self, row: int) -> None:
-        """One cycle on the bus: every drive's RPDO1 of `row` of the loaded targets, then SYNC."""
-        send = self.bus.send
+        """One cycle on the bus: every drive's RPDO1 of `row` of the loaded targets, then SYNC.
+
+        A frame the bus refuses with `can.CanOperationError` (on SocketCAN: ENOBUFS, or
+        "Transmit buffer full", when the adapter's transmit queue is full) is sent again
+        every `SEND_RETRY_PAUSE` until `SEND_RETRY_FRACTION` of a cycle has passed since
+        the cycle's first refusal, then the error is raised: the queue drains at the bus's
+        pace, so a short burst is absorbed within the cycle, a dead bus is a fault.
+        """
+        self._retry_until = 0.0
         for stream in self._streams:
-            send(stream.frame(row))
-        send(self.sync)
+            self._send(stream.frame(row))
+        self._send(self.sync)
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanOperationError as exc:
+            self._send_again(msg, exc)
+
+    def _send_again(self, msg: can.Message, error: can.CanOperationError) -> None:
+        now = time.perf_counter()
+        if not self._retry_until:
+            self._retry_until = now + SEND_RETRY_FRACTION * self.cycle_time
+        while now < self._retry_until:
+            time.sleep(SEND_RETRY_PAUSE)
+            self.send_retries += 1
+            try:
+                self.bus.send(msg)
+                return
+            except can.CanOperationError as exc:
+                error = exc
+            now = time.perf_counter()
+        raise error
 
     def reset_feedback(self) -> None:
         """Count TPDOs from here: call before the loop's first SYNC."""

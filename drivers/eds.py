@@ -49,7 +49,8 @@ def load(path: str | Path, node_id: int) -> canopen.ObjectDictionary:
     try:
         od = canopen.import_od(source, node_id)
     except Exception as exc:          # configparser and canopen raise many kinds
-        raise EdsError(f"{path}: not a readable EDS: {exc}") from None
+        detail = "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+        raise EdsError(f"{path}: not a readable EDS: {detail}") from None
     for variable in _variables(od):
         if variable.default is None and variable.value is None:
             variable.default = _zero(variable)

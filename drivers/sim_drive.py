@@ -36,7 +36,9 @@ read by `eds.load`) and behaves as that drive does out of the box:
 Faults can be injected (`SimulatedDrives.inject`) until `recover`: 'following_error'
 (the servo stalls: the actual position stops moving), 'drive_fault' (FAULT at once with
 EMCY 0x2310, and again after each fault reset or reset node while the cause persists),
-'lost_heartbeat' (no more heartbeats, PDOs still answered), 'silent' (answers nothing).
+'lost_heartbeat' (no more heartbeats, PDOs still answered), 'silent' (answers nothing),
+'disabled' (SWITCH ON DISABLED at once, without a fault, as a drive's local disable or
+safe torque off input does: statusword 0x0240), 'warning' (statusword bit 7 set).
 
 What the simulation leaves out: bus timing (frames take no time, as on python-can's
 virtual bus, which does not implement rate limiting or ID arbitration); time between
@@ -77,7 +79,7 @@ from .pdo import PdoLayout, PdoLayoutError
 
 logger = logging.getLogger(__name__)
 
-FAULTS = ('following_error', 'drive_fault', 'lost_heartbeat', 'silent')
+FAULTS = ('following_error', 'drive_fault', 'lost_heartbeat', 'silent', 'disabled', 'warning')
 INJECTED_FAULT_CODE = ds.EMCY_CONTINUOUS_OVERCURRENT     # the EMCY of 'drive_fault'
 _POWERED = ('SWITCHED ON', 'OPERATION ENABLED', 'QUICK STOP ACTIVE')
 _IDLE_WAIT = 0.02     # s: longest the serving thread blocks, so that stop() is prompt
@@ -370,7 +372,8 @@ class SimulatedDrive:
         self.statusword = (ds.SW_STATES[self.state][1] | ds.SW_REMOTE
                            | (ds.SW_VOLTAGE_ENABLED if self.state in _POWERED else 0)
                            | (ds.SW_CSP_FOLLOWING if csp and self.state == 'OPERATION ENABLED' else 0)
-                           | (ds.SW_CSP_FOLLOWING_ERROR if self.following_error else 0))
+                           | (ds.SW_CSP_FOLLOWING_ERROR if self.following_error else 0)
+                           | (ds.SW_WARNING if 'warning' in self.faults else 0))
 
     # ------------------------------------------------------------ object dictionary
     def _value(self, entry: ds.Entry, missing=None):
@@ -582,6 +585,9 @@ class SimulatedDrives:
             drive.faults.add(fault)
             if fault == 'drive_fault':
                 drive.fault(INJECTED_FAULT_CODE)
+            elif fault == 'disabled':
+                drive._enter('SWITCH ON DISABLED')
+            drive._update_statusword()
 
     def recover(self, node_id: int) -> None:
         """Lift the injected faults of a node (a latched FAULT still needs a fault reset)."""

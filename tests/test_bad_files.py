@@ -6,7 +6,9 @@ import pytest
 
 from orthoglide.cli.main import main
 
-from conftest import MACHINE_FILE, PAPER_JOB_TEXT, machine_text
+from conftest import MACHINE_FILE, PAPER_JOB_TEXT, ROOT, machine_text
+
+NO_CSP = ROOT / "tests" / "data" / "eds" / "no-csp.eds"
 
 CIRCLE = "  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10.0}\n"
 HEAD = "machine: machine.yaml\nstrategy: optimal\n"
@@ -57,8 +59,39 @@ MACHINE_CASES = [
     ("a drive too many", {"slider_b: {node_id": "slider_b: {node_id: 3, counts_per_meter: 100000000, "
                                                 "following_error: 0.002}\n  spindle: {node_id: 4}"},
      "spindle", "drives.spindle", r"unknown drive: the machine has exactly the drives table, slider_a, slider_b"),
-    ("unknown bus interface", {"interface:": "interface: pcan"}, "interface:",
-     "bus.interface", r"must be one of virtual, socketcan; got 'pcan'"),
+    ("unknown bus interface", {"interface:": "interface: pcann"}, "interface:",
+     "bus.interface", r"must be one of canalystii, .*, virtual; got 'pcann' \(did you mean 'pcan'\?\)"),
+    # the drives' EDS, the controller's heartbeat, the NMT reset and can.Bus's options (issue 10)
+    ("a drive's EDS without CSP", {"slider_a: {node_id": "slider_a: {node_id: 2, counts_per_meter: 100000000, "
+                                                         f"following_error: 0.002, eds: {NO_CSP}}}"},
+     "slider_a: {node_id", "drives.slider_a.eds",
+     r"drive 2 cannot run in CSP: its EDS no-csp.eds says supported drive modes \(0x6502\) = 0x00000001: "
+     r"no Cyclic Synchronous Position \(bit 7\)"),
+    ("a drive's EDS missing", {"table:    {node_id": "table:    {node_id: 1, counts_per_meter: 100000000, "
+                                                     "following_error: 0.002, eds: nowhere.eds}"},
+     "table:    {node_id", "drives.table.eds", r"nowhere.eds: file not found"),
+    ("a drive's EDS not an EDS", {"table:    {node_id": "table:    {node_id: 1, counts_per_meter: 100000000, "
+                                                        "following_error: 0.002, eds: machine.yaml}"},
+     "table:    {node_id", "drives.table.eds",
+     r".*machine.yaml: not a readable EDS: File contains no section headers.; file: 'machine.yaml.eds', line: 5"),
+    ("a state bit marked fatal", {"table:    {node_id": "table:    {node_id: 1, counts_per_meter: 100000000, "
+                                                        "following_error: 0.002, fatal_statusword_bits: [7, 3]}"},
+     "table:    {node_id", "drives.table.fatal_statusword_bits", r"bit 3 cannot be marked fatal: the bits that can "
+                                                               r"are 7, 8, 10, 11, 14, 15"),
+    ("controller node id of a drive", {"controller_node_id:": "controller_node_id: 2"},
+     "controller_node_id: 2", "bus.controller_node_id", r"2 is drive slider_a's node id"),
+    ("controller node id 0", {"controller_node_id:": "controller_node_id: 0"},
+     "controller_node_id: 0", "bus.controller_node_id", r"must be >= 1, got 0"),
+    ("controller heartbeat too slow for 0x1016", {"controller_heartbeat_period:": "controller_heartbeat_period: 30"},
+     "controller_heartbeat_period: 30", "bus.controller_heartbeat_period",
+     r"the drives consume it with 3 periods in 0x1016 \(1..65535 ms\): it must be 0.001..21.845 s, got 30 s"),
+    ("NMT reset misspelt", {"nmt_reset:": "nmt_reset: comunication"},
+     "nmt_reset: comunication", "bus.nmt_reset", r"must be one of node, communication, none; got 'comunication' "
+                                   r"\(did you mean 'communication'\?\)"),
+    ("bus option that is bus.channel", {"interface:": "interface: virtual\n  options: {channel: can1}"},
+     "options: {channel", "bus.options.channel", r"set bus.channel itself, not in options"),
+    ("bus option of a mapping", {"interface:": "interface: virtual\n  options: {fd: {a: 1}}"},
+     "options: {fd", "bus.options.fd", r"must be a number, a string, true/false or a list"),
     ("cycle time negative", {"cycle_time:": "cycle_time: -0.001"}, "cycle_time:",
      "motion.cycle_time", r"must be >= 0.00025 s, got -0.001"),
     ("waypoints off the cycle grid", {"waypoint_interval:": "waypoint_interval: 0.0105"}, "waypoint_interval:",
@@ -67,9 +100,9 @@ MACHINE_CASES = [
                                                         "following_error: 0.002}"},
      "table:    {node_id", "drives.table.counts_per_meter", r"must be a number"),
     # what bring-up and encoding would refuse, refused with its key (issue 11, item 3)
-    ("heartbeat under a millisecond", {"heartbeat_period:": "heartbeat_period: 0.0004"}, "heartbeat_period:",
+    ("heartbeat under a millisecond", {"heartbeat_period:": "heartbeat_period: 0.0004"}, "  heartbeat_period:",
      "bus.heartbeat_period", r"must be 0.001..65.535 s \(0x1017 holds 1..65535 ms\), got 0.0004 s"),
-    ("heartbeat over u16 ms", {"heartbeat_period:": "heartbeat_period: 70.0"}, "heartbeat_period:",
+    ("heartbeat over u16 ms", {"heartbeat_period:": "heartbeat_period: 70.0"}, "  heartbeat_period:",
      "bus.heartbeat_period", r"must be 0.001..65.535 s"),
     ("following-error window over u32", {"slider_a: {node_id": "slider_a: {node_id: 2, counts_per_meter: "
                                                                 "100000000, following_error: 50.0}"},

@@ -50,7 +50,7 @@ def test_check_lists_every_problem_and_exits_2(job_files, capsys):
     out = capsys.readouterr().out
     assert "NOT OK: 2 problems" in out
     assert "times slower" in out
-    assert "worst-case bus load 149.0 % is above the 80 % ceiling" in out
+    assert "worst-case bus load 149.3 % is above the 80 % ceiling" in out
 
 
 def test_check_reports_the_figures_a_person_needs(capsys):

@@ -195,7 +195,7 @@ def cmd_run(args) -> int:
 
     job = _job(args)
     bus = job.machine.bus
-    interface = args.bus or bus.interface
+    interface = _interface(args.bus) or bus.interface
     channel = args.channel or (bus.channel if interface == bus.interface else "vcan0")
     args.bus_name = f"--bus {interface} --channel {channel}"
     if args.log:
@@ -244,24 +244,38 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _interface(name: str | None) -> str | None:
+    """--bus: any python-can interface (virtual, socketcan, pcan, kvaser, ixxat, gs_usb, slcan, socketcand, ...)."""
+    import can
+
+    if name is not None and name not in can.interfaces.VALID_INTERFACES:
+        raise UserError(f"--bus: '{name}' is not a python-can interface; it knows "
+                        + ", ".join(sorted(can.interfaces.VALID_INTERFACES)))
+    return name
+
+
 def cmd_sim_drives(args) -> int:
     from orthoglide.drivers.sim_drive import serve
 
     from orthoglide.config.machine import load_machine
-    from orthoglide.run.run import home_counts_of
+    from orthoglide.run.run import bus_arguments, home_counts_of
 
     machine = load_machine(args.machine)
     try:
         nodes = [int(n) for n in args.nodes.split(",")] if args.nodes else [d.node_id for d in machine.drives]
     except ValueError:
         raise UserError(f"--nodes: give node ids separated by commas, e.g. 1,2,3; got '{args.nodes}'") from None
-    args.bus_name = f"--bus {args.bus} --channel {args.channel}"
+    interface = _interface(args.bus)
+    args.bus_name = f"--bus {interface} --channel {args.channel}"
     known = {d.node_id: i for i, d in enumerate(machine.drives)}
     positions = home_counts_of(machine)
     for node in nodes:
         if node not in known:
             raise UserError(f"--nodes: node {node} is not one of the machine's drives {sorted(known)}")
-    return serve(args.bus, args.channel, nodes, positions=[positions[known[n]] for n in nodes])
+    options = {k: v for k, v in bus_arguments(machine, interface, args.channel).items()
+               if k not in ("interface", "channel")}
+    return serve(interface, args.channel, nodes, positions=[positions[known[n]] for n in nodes],
+                 eds=[machine.drives[known[n]].eds for n in nodes], **options)
 
 
 def cmd_workspace(args) -> int:
@@ -396,7 +410,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = commands.add_parser("run", help="run a job on the drives (default: virtual bus, simulated drives)")
     run.add_argument("job")
-    run.add_argument("--bus", choices=("virtual", "socketcan"), help="override the machine file's bus")
+    run.add_argument("--bus", metavar="INTERFACE", help="override the machine file's bus.interface: any python-can "
+                     "interface (virtual, socketcan, pcan, kvaser, ixxat, gs_usb, slcan, socketcand, ...)")
     run.add_argument("--channel", help="bus channel, e.g. vcan0 or can0")
     run.add_argument("--log", help="run log directory (default runs/DATE-TIME, made unique)")
     run.add_argument("--overwrite", action="store_true", help="replace the run log already in --log")
@@ -404,7 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(run=cmd_run)
 
     sim = commands.add_parser("sim-drives", help="simulated CiA 402 drives on a bus, until Ctrl-C")
-    sim.add_argument("--bus", default="socketcan", choices=("virtual", "socketcan"))
+    sim.add_argument("--bus", default="socketcan", metavar="INTERFACE", help="any python-can interface "
+                     "(default socketcan; the machine file's bitrate and, for its own interface, options)")
     sim.add_argument("--channel", default="vcan0")
     sim.add_argument("--nodes", help="node ids, e.g. 1,2,3 (default: the machine's drives)")
     sim.add_argument("--machine", default=str(shipped(DEFAULT_MACHINE)),

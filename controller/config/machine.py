@@ -6,15 +6,22 @@ always ordered (table, slider_a, slider_b), matching rho = (rho1, rho2, rho3).
 
 from __future__ import annotations
 
+import functools
 import math
-from dataclasses import dataclass
+import os
+import stat
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import can
 import numpy as np
 
-from orthoglide.config.limits import MIN_CYCLE_TIME
+from orthoglide.config.limits import MAX_FILE_BYTES, MIN_CYCLE_TIME
 from orthoglide.config.yamlfile import ConfigError, Section, load_section
-from orthoglide.drivers import cia402
+from orthoglide.drivers import EDS_PATH, cia402
+from orthoglide.drivers import eds as edsfile
+from orthoglide.drivers.drive import NMT_RESETS, DriveError, csp_layouts, watchdog_configuration
+from orthoglide.drivers.feedback import HEARTBEAT_TIMEOUT_PERIODS
 from orthoglide.drivers.scaling import ScalingError, to_counts
 from orthoglide.model.kinematics import Geometry, unit
 
@@ -66,6 +73,10 @@ class Drive:
     sign: int
     offset: float            # metres: the joint position at which the drive reads zero counts
     following_error: float   # metres: largest |actual - commanded| before the job stops
+    eds: str = str(EDS_PATH)  # the drive's EDS or DCF (checked for CSP when the file is read)
+    fatal_status_mask: int = 0   # statusword bits that stop the job when the drive sets them
+    rpdo_bytes: int = 6      # RPDO1 (controlword, target position) and TPDO1 (statusword,
+    tpdo_bytes: int = 6      # position actual value) payloads, as the drive's EDS types them
 
 
 @dataclass(frozen=True)
@@ -78,6 +89,10 @@ class Bus:
     load_ceiling: float
     heartbeat_period: float
     feedback_timeout_cycles: int
+    options: dict = field(default_factory=dict)    # more keyword arguments for can.Bus
+    controller_node_id: int | None = None           # the controller's heartbeat, None: none
+    controller_heartbeat_period: float = 0.1        # s; each drive consumes it (0x1016)
+    nmt_reset: str = "communication"                # at bring-up: communication, node or none
 
 
 @dataclass(frozen=True)
@@ -185,13 +200,16 @@ def _drives(root: Section) -> tuple[Drive, ...]:
     result = []
     for name in JOINT_NAMES:
         d = drives.section(name)
+        node_id = d.integer("node_id", min=1, max=127)
+        eds, rpdo_bytes, tpdo_bytes = _eds(d, node_id)
         result.append(Drive(
             name,
-            d.integer("node_id", min=1, max=127),
+            node_id,
             d.number("counts_per_meter", above=0.0),
             _sign(d),
             d.number("offset", 0.0, unit="m"),
             d.number("following_error", above=0.0, unit="m"),
+            eds, _fatal_status_mask(d), rpdo_bytes, tpdo_bytes,
         ))
         d.done()
     for key in drives.data:
@@ -207,6 +225,59 @@ def _drives(root: Section) -> tuple[Drive, ...]:
     return tuple(result)
 
 
+#: Statusword bits a machine file may mark fatal: the warning (7), the manufacturer's (8, 14,
+#: 15), 10 and internal limit active (11). The state bits, bit 13 (following error) and
+#: the bits set in normal operation (4 voltage enabled, 9 remote, 12 following the target)
+#: are checked by the loop anyway.
+FATAL_STATUS_BITS = (7, 8, 10, 11, 14, 15)
+
+
+def _fatal_status_mask(section: Section) -> int:
+    """`fatal_statusword_bits: [7, 11]`: the loop stops the job when the drive sets one."""
+    bits = section.raw("fatal_statusword_bits", [])
+    if not isinstance(bits, list):
+        raise section.error("fatal_statusword_bits", "must be a list of bit numbers, e.g. [7, 11]")
+    mask = 0
+    for bit in bits:
+        if isinstance(bit, bool) or bit not in FATAL_STATUS_BITS:
+            raise section.error("fatal_statusword_bits", f"bit {bit!r} cannot be marked fatal: the bits that can are "
+                                f"{', '.join(map(str, FATAL_STATUS_BITS))} (the state and bit 13 are always checked)")
+        mask |= 1 << bit
+    return mask
+
+
+def _eds(section: Section, node_id: int) -> tuple[str, int, int]:
+    """The drive's EDS (relative to the machine file; default the project's), checked for CSP
+    now, so that `check` refuses what bring-up would: (path, RPDO1 bytes, TPDO1 bytes)."""
+    if "eds" not in section:
+        section.raw("eds", None)
+        path = written = Path(EDS_PATH)
+    else:
+        written = section.string("eds")
+        path = Path(section.file).parent / written
+    try:
+        info = os.stat(path)
+    except OSError as exc:
+        raise section.error("eds", f"{written}: "
+                            + ("file not found" if isinstance(exc, FileNotFoundError) else exc.strerror)) from None
+    if not stat.S_ISREG(info.st_mode) or info.st_size > MAX_FILE_BYTES:
+        raise section.error("eds", f"{written}: not a regular file of at most {MAX_FILE_BYTES // 2**20} MiB")
+    try:
+        od = _object_dictionary(str(path), info.st_mtime_ns, info.st_size)
+        rpdo, tpdo = csp_layouts(od, node_id, path.name)
+    except edsfile.EdsError as exc:
+        raise section.error("eds", str(exc)) from None
+    except DriveError as exc:
+        raise section.error("eds", f"drive {node_id} cannot run in CSP: {exc.detail}") from None
+    return str(path), rpdo.nbytes, tpdo.nbytes
+
+
+@functools.lru_cache(maxsize=16)
+def _object_dictionary(path: str, mtime_ns: int, size: int):
+    """An EDS read once per version of the file (three drives often share one)."""
+    return edsfile.load(path, 1)
+
+
 def _sign(section: Section) -> int:
     sign = section.integer("sign", 1)
     if sign not in (1, -1):
@@ -214,18 +285,64 @@ def _sign(section: Section) -> int:
     return sign
 
 
-def _bus(root: Section) -> Bus:
+def _bus(root: Section, drives: tuple[Drive, ...]) -> Bus:
     bus = root.section("bus", None)
     result = Bus(
-        bus.string("interface", "virtual", choices=("virtual", "socketcan")),
-        bus.string("channel", "orthoglide"),
+        bus.string("interface", "virtual", choices=tuple(sorted(can.interfaces.VALID_INTERFACES))),
+        _channel(bus),
         bus.integer("bitrate", 1_000_000, min=10_000, max=1_000_000),
         bus.number("load_ceiling", 0.70, above=0.0, max=1.0),
         _heartbeat_period(bus),
         bus.integer("feedback_timeout_cycles", 5, min=1, max=1_000_000),
+        _options(bus),
+        _controller_node_id(bus, drives),
+        bus.number("controller_heartbeat_period", 0.1, above=0.0, unit="s"),
+        bus.string("nmt_reset", "communication", choices=tuple(NMT_RESETS)),
     )
+    try:
+        watchdog_configuration(result.controller_node_id, HEARTBEAT_TIMEOUT_PERIODS * result.controller_heartbeat_period)
+    except ValueError:
+        raise bus.error("controller_heartbeat_period", f"the drives consume it with {HEARTBEAT_TIMEOUT_PERIODS} "
+                        f"periods in 0x1016 (1..65535 ms): it must be 0.001..{65.535 / HEARTBEAT_TIMEOUT_PERIODS:g} s, "
+                        f"got {result.controller_heartbeat_period:g} s") from None
     bus.done()
     return result
+
+
+def _channel(bus: Section) -> str | int:
+    """A name (can0, PCAN_USBBUS1) or a number (Kvaser's, Vector's channel 0)."""
+    value = bus.raw("channel", "orthoglide")
+    if isinstance(value, bool) or not isinstance(value, (str, int)) or value == "":
+        raise bus.error("channel", f"must be a channel name or number, got {value!r}")
+    return value
+
+
+def _options(bus: Section) -> dict:
+    """`options:` more keyword arguments for python-can's `can.Bus` (e.g. PCAN's `fd`, slcan's `tty_baudrate`)."""
+    options = bus.section("options", None)
+    result = {}
+    for key, value in options.data.items():
+        options.raw(key)
+        if key in ("interface", "channel", "bitrate"):
+            raise options.error(str(key), f"set bus.{key} itself, not in options")
+        if not isinstance(key, str) or not key.isidentifier():
+            raise options.error(str(key), "must be a python-can keyword argument name")
+        if not (value is None or isinstance(value, (str, int, float, bool, list))):
+            raise options.error(str(key), "must be a number, a string, true/false or a list")
+        result[key] = value
+    return result
+
+
+def _controller_node_id(bus: Section, drives: tuple[Drive, ...]) -> int | None:
+    """The node id of the controller's heartbeat, which every drive watches; none if absent."""
+    if "controller_node_id" not in bus:
+        bus.raw("controller_node_id", None)
+        return None
+    node_id = bus.integer("controller_node_id", min=1, max=127)
+    for drive in drives:
+        if drive.node_id == node_id:
+            raise bus.error("controller_node_id", f"{node_id} is drive {drive.name}'s node id")
+    return node_id
 
 
 def _heartbeat_period(bus: Section) -> float:
@@ -271,7 +388,8 @@ def load_machine(path: str | Path) -> Machine:
     """Read and check a machine file; raises `ConfigError` naming file, line and key."""
     root = load_section(path)
     joints = _joints(root)
-    machine = Machine(str(path), _geometry(root), joints, _drives(root), _bus(root), _motion(root),
+    drives = _drives(root)
+    machine = Machine(str(path), _geometry(root), joints, drives, _bus(root, drives), _motion(root),
                       _home(root, joints))
     _check_encoding(root, machine)
     root.done()

@@ -17,8 +17,10 @@ import numpy as np
 
 from orthoglide.config.job import Job
 from orthoglide.config.limits import MAX_CYCLES
-from orthoglide.drivers.busload import BusLoadError, check_load, csp_payload_sizes, load
+from orthoglide.config.machine import Machine
+from orthoglide.drivers.busload import BusLoadError, check_load, csp_frames, load
 from orthoglide.drivers.drive import csp_configuration
+from orthoglide.drivers.feedback import HEARTBEAT_TIMEOUT_PERIODS
 from orthoglide.model import kinematics as kin
 from orthoglide.plan.planner import Plan, PlanError, dynamic_problems, plan_job
 from orthoglide.stream import setpoints as sp
@@ -71,10 +73,27 @@ def slowed_stream(job: Job, start_pose: np.ndarray | None, plan: Plan) -> sp.Set
             needed = exc.needed
 
 
-def bus_load(job: Job) -> float:
-    """The worst-case load of the cyclic frames; raises `BusLoadError` above the ceiling."""
+def cyclic_frames(machine: Machine) -> tuple:
+    """Every frame the machine's configuration puts on the bus per cycle, heartbeats included:
+    the same count as `DriveGroup.frames_per_cycle`, which `run` checks again on the bus."""
+    bus, first = machine.bus, machine.drives[0]
+    return csp_frames(len(machine.drives), machine.motion.cycle_time, drive_heartbeat_period=bus.heartbeat_period,
+                      controller_heartbeat_period=(bus.controller_heartbeat_period
+                                                   if bus.controller_node_id is not None else None),
+                      rpdo_bytes=first.rpdo_bytes, tpdo_bytes=first.tpdo_bytes)
+
+
+def bus_load_fact(machine: Machine, frames) -> str:
+    """The bus load line `check` prints and `run`'s summary keeps."""
+    fraction = load(frames, machine.bus.bitrate, machine.motion.cycle_time)
+    return (f"{fraction * 100:.1f} % worst case at {machine.bus.bitrate / 1000:g} kbit/s "
+            f"(ceiling {machine.bus.load_ceiling * 100:g} %), heartbeats included")
+
+
+def bus_load(job: Job, frames=None) -> float:
+    """The worst-case load of the cyclic frames (default: `cyclic_frames`); `BusLoadError` above the ceiling."""
     bus, cycle = job.machine.bus, job.machine.motion.cycle_time
-    return check_load(csp_payload_sizes(len(job.machine.drives)), bus.bitrate, cycle, bus.load_ceiling)
+    return check_load(cyclic_frames(job.machine) if frames is None else frames, bus.bitrate, cycle, bus.load_ceiling)
 
 
 def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None) -> PreflightReport:
@@ -110,10 +129,12 @@ def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None)
                               int(round(drive.following_error * drive.counts_per_meter)))
         except ValueError as exc:
             report.problems.append(f"drive {drive.node_id} ({drive.name}) cannot be configured: {exc}")
-    sizes = csp_payload_sizes(len(machine.drives))
-    fraction = load(sizes, machine.bus.bitrate, machine.motion.cycle_time)
-    report.add("bus load", f"{fraction * 100:.1f} % worst case at {machine.bus.bitrate / 1000:g} kbit/s "
-                           f"(ceiling {machine.bus.load_ceiling * 100:g} %)")
+    report.add("bus load", bus_load_fact(machine, cyclic_frames(machine)))
+    bus = machine.bus
+    report.add("watchdog", f"every drive stops {HEARTBEAT_TIMEOUT_PERIODS * bus.controller_heartbeat_period:g} s "
+                           f"after the controller's last heartbeat (node {bus.controller_node_id}, every "
+                           f"{bus.controller_heartbeat_period:g} s)" if bus.controller_node_id is not None else
+               "none: bus.controller_node_id is not set, a drive holds its last target if the controller dies")
     try:
         bus_load(job)
     except BusLoadError as exc:

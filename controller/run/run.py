@@ -34,7 +34,8 @@ from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
 from orthoglide.drivers.drive import DriveError, DriveGroup
 from orthoglide.drivers.sim_drive import SimulatedDrives
-from orthoglide.run.checks import check_job
+from orthoglide.drivers.busload import BusLoadError
+from orthoglide.run.checks import bus_load, bus_load_fact, check_job
 from orthoglide.servo.clock import realtime_restore, realtime_setup
 from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome, ServoLoop, StopRequest
 from orthoglide.servo.runlog import RunLog
@@ -95,22 +96,31 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     records = CycleRecords(_capacity(job, plan))
     with ExitStack() as stack:
         runlog = RunLog(log_dir, records, on_failure=stop)      # a log that cannot be written stops the job
-        summary = {"job": job.file, "machine": machine.file, "bus": {"interface": interface, "channel": channel},
+        arguments = bus_arguments(machine, interface, channel)
+        summary = {"job": job.file, "machine": machine.file, "bus": arguments,
                    "outcome": Outcome.REFUSED.value, "reason": "the run did not start"}
         stack.callback(lambda: runlog.close(summary))
         if interface == "virtual" and simulated is None:
             drives = SimulatedDrives(interface, channel, [d.node_id for d in machine.drives],
                                      positions=home_counts_of(machine, machine.home if machine.home is not None
-                                                              else plan.rho[0]))
+                                                              else plan.rho[0]), eds=[d.eds for d in machine.drives])
             drives.start()
             stack.callback(drives.stop)
-        runlog.start_capture(interface, channel)
-        bus = can.Bus(interface=interface, channel=channel)
+        bus = runlog.start_capture(open_bus(arguments), channel)     # bus.log from this connection
         stack.callback(bus.shutdown)
         group = DriveGroup(bus, [d.node_id for d in machine.drives], cycle_time=machine.motion.cycle_time,
                            heartbeat_period=machine.bus.heartbeat_period,
                            following_error_windows=[int(round(d.following_error * d.counts_per_meter))
-                                                    for d in machine.drives])
+                                                    for d in machine.drives],
+                           eds=[d.eds for d in machine.drives], nmt_reset=machine.bus.nmt_reset,
+                           controller_node_id=machine.bus.controller_node_id,
+                           controller_heartbeat_period=machine.bus.controller_heartbeat_period)
+        frames = group.frames_per_cycle()                   # the figure `check` gave, from the drives' EDS
+        summary["bus_load"] = bus_load_fact(machine, frames)
+        try:
+            bus_load(job, frames)
+        except BusLoadError as exc:
+            raise RunRefused(str(exc)) from None
         stack.enter_context(group)
         try:
             counts = group.configure()                            # 2: nothing enabled yet
@@ -138,8 +148,15 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         except DriveError as exc:
             summary.update(outcome=Outcome.FAULT.value, reason=str(exc))
             raise RunFailed(str(exc)) from None
-        with _realtime(realtime), _reporting(progress, records, len(targets) + HOLD_CYCLES, machine):
-            result = loop.run()
+        try:
+            with _realtime(realtime), _reporting(progress, records, len(targets) + HOLD_CYCLES, machine):
+                result = loop.run()                               # a fault inside is its result
+        except BaseException as exc:                              # around it: stop all the same
+            reason = f"{type(exc).__name__} around the servo loop: {exc}"
+            log.exception("%s", reason)
+            summary.update(outcome=Outcome.FAULT.value, reason=reason, cycles=records.done)
+            _stop_all(group)
+            raise RunFailed(reason) from exc
         try:
             group.bring_down()                                    # 5
         except DriveError as exc:
@@ -150,10 +167,25 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
                        stop_cycle=result.stop_cycle, path_start_cycle=stream.path_start,
                        stream_cycles=len(stream.position), time_scale=stream.time_scale,
                        worst_following_error_m=result.worst_following_error, timing=result.timing,
-                       faults=[str(f) for f in group.faults.log])
+                       faults=[str(f) for f in group.faults.log], send_retries=group.send_retries)
     if result.outcome is Outcome.FAULT:
         raise RunFailed(result.reason)
     return RunResult(result, stream, log_dir, stop.signal)
+
+
+def bus_arguments(machine: Machine, interface: str, channel: str | int) -> dict:
+    """What `can.Bus` is opened with: the machine file's bitrate, and its `options` when the
+    interface is the machine file's own (another interface, from --bus, gets none)."""
+    options = machine.bus.options if interface == machine.bus.interface else {}
+    return {"interface": interface, "channel": channel, "bitrate": machine.bus.bitrate, **options}
+
+
+def open_bus(arguments: dict) -> can.BusABC:
+    """`can.Bus(**arguments)`; an argument the interface refuses is a `can.CanInitializationError`."""
+    try:
+        return can.Bus(**arguments)
+    except (TypeError, ValueError) as exc:
+        raise can.CanInitializationError(f"{exc}") from None
 
 
 def stop_targets(machine: Machine, stream: sp.Setpoints, row: int) -> np.ndarray:
@@ -167,7 +199,17 @@ def stop_targets(machine: Machine, stream: sp.Setpoints, row: int) -> np.ndarray
 
 def _axis_checks(machine: Machine) -> AxisChecks:
     return AxisChecks(tuple(j.name for j in machine.joints), np.array([d.counts_per_meter for d in machine.drives]),
-                      np.array([d.following_error for d in machine.drives]), machine.bus.feedback_timeout_cycles)
+                      np.array([d.following_error for d in machine.drives]), machine.bus.feedback_timeout_cycles,
+                      np.array([d.fatal_status_mask for d in machine.drives], np.uint16))
+
+
+def _stop_all(group: DriveGroup) -> None:
+    """Quick stop, then disable, every drive that still answers; whatever fails is logged."""
+    for step in (group.quick_stop, group.bring_down):
+        try:
+            step()
+        except Exception as exc:
+            log.error("%s: %s", step.__name__, exc)
 
 
 def _capacity(job: Job, plan) -> int:

@@ -2,8 +2,10 @@
 
 Each cycle (on the `CycleClock`'s absolute grid) sends the drives' targets and SYNC,
 then checks what the drives said about the cycles before: faults (EMCY, lost
-heartbeat, a FAULT statusword), feedback missing for `feedback_timeout` cycles, and
-each axis's following error against the target it was following. It publishes one
+heartbeat, unexpected NMT state), feedback missing for `feedback_timeout` cycles, every
+drive's CiA 402 state from its TPDO's statusword (`status_problem`: OPERATION ENABLED,
+no following error bit, no bit the machine file marks fatal), and each axis's
+following error against the target it was following. It publishes one
 record per cycle (`CycleRecords`) and nothing else: no planning, no printing, no file.
 The per-cycle path only indexes arrays prepared before the job.
 
@@ -14,8 +16,10 @@ the place to publish its records; a `StopRequest` it polls; and `stop_targets(ro
 which gives the controlled stop's targets (counts) from the state of a row.
 
 Stopping: a stop request (Ctrl-C, SIGTERM) replaces the rest of the stream by the
-stop's targets from the row last sent. A fault stops at once: no more frames, every
-drive quick-stopped by SDO; the caller disables them.
+stop's targets from the row last sent; a second signal during it is a fault. A fault
+stops at once: no more frames, every drive quick-stopped by SDO; the caller disables
+them. Anything raised inside the loop (the bus refusing a frame for longer than
+`DriveGroup.send_cycle` retries, a bug) is a fault too, named in the result.
 """
 
 from __future__ import annotations
@@ -26,10 +30,10 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
+import can
 import numpy as np
 
 from orthoglide.drivers import cia402
-from orthoglide.drivers.drive import DriveError
 from orthoglide.servo.clock import CycleClock, CycleStats
 from orthoglide.servo.state import ACTUAL, FOLLOWING_ERROR, GRID, LATENESS, SENT, STATUS, CycleRecords
 
@@ -61,10 +65,13 @@ class StopRequest:
     def __init__(self):
         self.reason: str | None = None
         self.signal: int | None = None      # the signal that asked, if one did
+        self.abort: str | None = None       # a second signal: stop at once, as on a fault
 
     def __call__(self, reason: str, signum: int | None = None) -> None:
         if self.reason is None:
             self.reason, self.signal = reason, signum
+        elif signum is not None and self.abort is None:
+            self.abort = f"{reason} again during the controlled stop ({self.reason})"
 
 
 @dataclass(frozen=True)
@@ -75,6 +82,31 @@ class AxisChecks:
     counts_per_meter: np.ndarray        # (axes,)
     following_error: np.ndarray         # (axes,) m: largest |actual - commanded|
     feedback_timeout: int               # cycles without a TPDO before the job stops
+    fatal_status_mask: np.ndarray | None = None   # (axes,) statusword bits that stop the job
+
+
+#: What the statusword of a drive running CSP must show under `RUNNING_MASK` (plus the
+#: machine file's fatal bits): OPERATION ENABLED (not QUICK STOP ACTIVE, not FAULT, not
+#: disabled) and no following error (bit 13).
+RUNNING_MASK = cia402.SW_STATES['OPERATION ENABLED'][0] | cia402.SW_CSP_FOLLOWING_ERROR
+RUNNING = cia402.SW_STATES['OPERATION ENABLED'][1]
+_BIT_NAMES = {7: "warning", 8: "manufacturer-specific", 10: "target reached", 11: "internal limit active",
+              14: "manufacturer-specific", 15: "manufacturer-specific"}
+
+
+def status_problem(statusword: int, fatal_mask: int = 0) -> str | None:
+    """What is wrong with a running drive's statusword, in words; None if nothing is."""
+    statusword = int(statusword)
+    state = cia402.state_of(statusword)
+    if state != 'OPERATION ENABLED':
+        return f"statusword 0x{statusword:04X} says {state}, not OPERATION ENABLED"
+    if statusword & cia402.SW_CSP_FOLLOWING_ERROR:
+        return f"statusword 0x{statusword:04X} says following error (bit 13)"
+    bits = [b for b in range(16) if (statusword & fatal_mask) >> b & 1]
+    if bits:
+        return (f"statusword 0x{statusword:04X} has " + ", ".join(f"bit {b} ({_BIT_NAMES.get(b, 'bit')})" for b in bits)
+                + " set, which the machine file marks fatal")
+    return None
 
 
 class ServoLoop:
@@ -84,25 +116,54 @@ class ServoLoop:
                  records: CycleRecords, stop: StopRequest, stop_targets: Callable[[int], np.ndarray]):
         self.drives, self.targets, self.cycle_time, self.checks = drives, targets, cycle_time, checks
         self.records, self.stop, self.stop_targets = records, stop, stop_targets
+        self._worst = np.zeros(len(drives.node_ids))     # (axes,) m, so far
+        self._clock: CycleClock | None = None
 
     def run(self) -> LoopResult:
+        """Stream the job; whatever is raised inside is a fault, after which every drive is quick-stopped."""
+        drives = self.drives
+        try:
+            outcome, reason, stop_cycle, worst = self._run()
+        except BaseException as exc:        # the bus, a bug, a KeyboardInterrupt: stop every drive
+            if isinstance(exc, can.CanError):
+                reason = f"the CAN bus refused a frame: {exc}"
+                log.error("%s", reason)
+            else:
+                reason = f"{type(exc).__name__} in the servo loop: {exc}"
+                log.exception("%s", reason)
+            outcome, stop_cycle, worst = Outcome.FAULT, self.records.done, self._worst
+        if outcome is Outcome.FAULT:
+            log.error("stopping all drives: %s", reason)
+            try:
+                drives.quick_stop()
+            except Exception as exc:                   # the faulty drive may not answer
+                log.error("quick stop: %s", exc)
+        stats = self._clock.stats() if self._clock is not None else CycleClock(self.cycle_time, capacity=1).stats()
+        return LoopResult(outcome, reason, self.records.done, stop_cycle, worst.copy(), stats)
+
+    def _run(self) -> tuple[Outcome, str, int | None, np.ndarray]:
         drives, checks = self.drives, self.checks
         axes_count = len(drives.node_ids)
         received = np.zeros(axes_count, np.int64)          # one consistent copy of the feedback per cycle
         actual = np.zeros(axes_count, np.int32)
         status = np.zeros(axes_count, np.uint16)
+        fatal = (np.zeros(axes_count, np.uint16) if checks.fatal_status_mask is None
+                 else np.asarray(checks.fatal_status_mask, np.uint16))
+        running_mask = fatal | RUNNING_MASK
+        masked = np.zeros(axes_count, np.uint16)
+        wrong = np.zeros(axes_count, bool)
         rows = self.records.rows
         capacity = len(rows)
         targets = self.targets
         drives.load(targets)
         total = len(targets)
-        clock = CycleClock(self.cycle_time, capacity=capacity)
+        clock = self._clock = CycleClock(self.cycle_time, capacity=capacity)
         sent = np.zeros((capacity, axes_count), np.int64)   # what went out, by release
         flat_sent = sent.ravel()
         followed = np.zeros(axes_count, np.int64)
         expected = np.zeros(axes_count, np.int64)
         error = np.zeros(axes_count)
-        worst = np.zeros(axes_count)
+        worst = self._worst = np.zeros(axes_count)
         axes = np.arange(axes_count)
         limits, counts_per_meter, timeout = checks.following_error, checks.counts_per_meter, checks.feedback_timeout
         base = 0                 # release of row 0 of the active targets
@@ -118,8 +179,9 @@ class ServoLoop:
             # makes a target jump). The grid itself never drifts; stalls count as missed.
             i = clock.cycles - 1
             if i >= capacity:
-                outcome, reason, stop_cycle = Outcome.FAULT, "the run outlasted its log capacity", i
-                break
+                return Outcome.FAULT, "the run outlasted its log capacity", i, worst
+            if self.stop.abort is not None:
+                return Outcome.FAULT, self.stop.abort, i, worst
             if self.stop.reason is not None and stop_cycle is None:
                 stop_cycle = i
                 targets = self.stop_targets(k if base == 0 else len(self.targets) - 1)
@@ -138,24 +200,28 @@ class ServoLoop:
                 if i > timeout and i - received.min() > timeout:
                     node = drives.node_ids[int(np.argmin(received))]
                     fault = f"drive {node}: no feedback for {i - int(received.min())} cycles"
-                elif np.any(status & cia402.SW_FAULT):
-                    axis = int(np.argmax(status & cia402.SW_FAULT))
-                    fault = f"drive {drives.node_ids[axis]}: statusword 0x{int(status[axis]):04X} says FAULT"
-                elif received.min() >= 1:
-                    # a TPDO of cycle r reports the position sampled at SYNC r: the drive was
-                    # then following the target of cycle r - 1
-                    np.subtract(received, 1, out=followed)
-                    followed *= axes_count
-                    followed += axes
-                    np.take(flat_sent, followed, out=expected)
-                    np.subtract(actual, expected, out=error)
-                    np.abs(error, out=error)
-                    error /= counts_per_meter
-                    np.maximum(worst, error, out=worst)
-                    if np.any(error > limits):
-                        axis = int(np.argmax(error / limits))
-                        fault = (f"drive {drives.node_ids[axis]} ({checks.names[axis]}): following error "
-                                 f"{error[axis] * 1e3:.3f} mm exceeds {limits[axis] * 1e3:g} mm")
+                elif received.min() >= 0:
+                    np.bitwise_and(status, running_mask, out=masked)
+                    np.not_equal(masked, RUNNING, out=wrong)
+                    if wrong.any():
+                        axis = int(np.argmax(wrong))
+                        fault = (f"drive {drives.node_ids[axis]} ({checks.names[axis]}): "
+                                 f"{status_problem(status[axis], int(fatal[axis]))}")
+                    elif received.min() >= 1:
+                        # a TPDO of cycle r reports the position sampled at SYNC r: the drive was
+                        # then following the target of cycle r - 1
+                        np.subtract(received, 1, out=followed)
+                        followed *= axes_count
+                        followed += axes
+                        np.take(flat_sent, followed, out=expected)
+                        np.subtract(actual, expected, out=error)
+                        np.abs(error, out=error)
+                        error /= counts_per_meter
+                        np.maximum(worst, error, out=worst)
+                        if np.any(error > limits):
+                            axis = int(np.argmax(error / limits))
+                            fault = (f"drive {drives.node_ids[axis]} ({checks.names[axis]}): following error "
+                                     f"{error[axis] * 1e3:.3f} mm exceeds {limits[axis] * 1e3:g} mm")
             row = rows[i]
             row[GRID] = grid
             row[LATENESS] = clock.last_lateness_ns / 1000.0
@@ -165,12 +231,5 @@ class ServoLoop:
             row[FOLLOWING_ERROR] = error
             self.records.done = i + 1
             if fault is not None:
-                outcome, reason, stop_cycle = Outcome.FAULT, fault, i
-                break
-        if outcome is Outcome.FAULT:
-            log.error("stopping all drives: %s", reason)
-            try:
-                drives.quick_stop()
-            except DriveError as exc:                   # the faulty drive may not answer
-                log.error("quick stop: %s", exc)
-        return LoopResult(outcome, reason, self.records.done, stop_cycle, worst.copy(), clock.stats())
+                return Outcome.FAULT, fault, i, worst
+        return outcome, reason, stop_cycle, worst

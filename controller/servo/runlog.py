@@ -6,8 +6,10 @@ thread that reads what the cyclic loop recorded, so the loop itself does no I/O,
 `close` (always reached through `finally`) writes whatever is left and the summary.
 
 Files:
-  bus.log        every frame, candump's log format (`(time) channel id#data`), via
-                 python-can's CanutilsLogWriter on a second connection to the bus;
+  bus.log        every frame the controller sent or received, candump's log format
+                 (`(time) channel id#data`), in the order it sent and received them,
+                 stamped with its clock (`CapturedBus`: the controller's own connection,
+                 since PCAN-Basic and others allow one per channel);
   setpoints.csv  the validated stream: t, rho1..3 (m) and the targets in counts;
   feedback.csv   one row per released cycle (one SYNC each), in order: its grid cycle and
                  lateness, what was sent and what came back;
@@ -30,6 +32,7 @@ import numpy as np
 from orthoglide.servo.state import COLUMNS, CycleRecords
 
 FLUSH_PERIOD = 0.2            # s between writes of the writer thread
+CAPTURE_FRAMES = 1 << 16      # frames the capture holds before the writer must have taken them
 
 
 RUN_LOG_FILES = ("bus.log", "setpoints.csv", "feedback.csv", "events.log", "summary.json")
@@ -62,27 +65,101 @@ class RunLogError(OSError):
     """A file of the run log could not be written: the run must not go on unrecorded."""
 
 
+class CapturedBus(can.BusABC):
+    """The controller's bus connection, recording every frame it sends and receives for bus.log.
+
+    The capture cannot open a connection of its own (PCAN-Basic allows one per channel,
+    and python-can does not echo a connection's own frames to it): this wraps the one
+    connection the controller has. A frame is recorded once the bus took it (`send`) or
+    handed it over (`recv`, on the notifier's thread), in that order, into a ring
+    preallocated for `capacity` frames: nothing is kept per frame, so the cyclic sends
+    stay free of allocation. The run log's writer thread takes the frames out (`take`);
+    one it was too slow to take before the ring came round is a failure of the run log.
+    The controller's heartbeat (`send_periodic`) is sent by python-can's thread through
+    `send`, so it is recorded too.
+    """
+
+    def __init__(self, bus: can.BusABC, capacity: int = CAPTURE_FRAMES):
+        self.bus = bus
+        self.channel_info = bus.channel_info
+        self._time = np.zeros(capacity)
+        self._id = np.zeros(capacity, np.uint32)
+        self._flags = np.zeros(capacity, np.uint8)      # bit 0 extended id, 1 remote, 2 error, 3 received
+        self._dlc = np.zeros(capacity, np.uint8)
+        self._data = bytearray(8 * capacity)
+        self._view = memoryview(self._data)
+        self._recorded = 0          # frames recorded since the start
+        self._taken = 0             # frames the writer took
+        self._lock = threading.Lock()
+        super().__init__(channel=bus.channel_info)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        stamp = time.time()
+        self.bus.send(msg, timeout)
+        self._record(msg, stamp, 0)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            self._record(msg, time.time(), 8)
+        return msg, True
+
+    def _record(self, msg: can.Message, stamp: float, received: int) -> None:
+        with self._lock:
+            i = self._recorded % len(self._time)
+            n = len(msg.data)
+            if n > 8:                           # CAN FD: the first 8 bytes (the controller sends none)
+                n, msg = 8, can.Message(arbitration_id=msg.arbitration_id, data=msg.data[:8])
+            self._time[i] = stamp
+            self._id[i] = msg.arbitration_id
+            self._flags[i] = received | msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
+            self._dlc[i] = n                   # the data's length: a reused message may carry a stale dlc
+            self._view[8 * i:8 * i + n] = msg.data
+            self._recorded += 1
+
+    def take(self) -> tuple[list[can.Message], int]:
+        """The frames recorded since the last call, as messages, and how many were lost."""
+        with self._lock:
+            recorded, capacity = self._recorded, len(self._time)
+            lost = max(0, recorded - self._taken - capacity)
+            first = self._taken + lost
+            rows = [k % capacity for k in range(first, recorded)]
+            taken = (self._time[rows], self._id[rows], self._flags[rows], self._dlc[rows],
+                     [bytes(self._view[8 * i:8 * i + min(int(self._dlc[i]), 8)]) for i in rows])
+            self._taken = recorded
+        messages = [can.Message(timestamp=float(t), arbitration_id=int(cob), is_extended_id=bool(f & 1),
+                                is_remote_frame=bool(f & 2), is_error_frame=bool(f & 4), is_rx=bool(f & 8),
+                                dlc=int(dlc), data=data, check=False)
+                    for t, cob, f, dlc, data in zip(*taken)]
+        return messages, lost
+
+    def shutdown(self) -> None:
+        super().shutdown()              # stops the periodic tasks (the heartbeat) first
+        self.bus.shutdown()
+
+    @property
+    def state(self) -> can.BusState:
+        return self.bus.state
+
+
 class BusCapture(can.CanutilsLogWriter):
-    """candump-format capture that flushes at most `FLUSH_PERIOD` after each frame.
+    """candump-format bus.log, written in batches by the run log's writer thread.
 
     A write that fails (a full disk) is reported once to `failed` and the capture stops.
     """
 
     def __init__(self, path: Path, channel: str, failed: Callable[[str], None]):
         super().__init__(str(path), channel=channel)
-        self._flushed = time.monotonic()
         self._failed = failed
         self._broken = False
 
-    def on_message_received(self, msg: can.Message) -> None:
-        if self._broken:
+    def write_batch(self, messages: list[can.Message]) -> None:
+        if self._broken or not messages:
             return
         try:
-            super().on_message_received(msg)
-            now = time.monotonic()
-            if now - self._flushed > FLUSH_PERIOD:
-                self.file.flush()
-                self._flushed = now
+            for msg in messages:
+                self.on_message_received(msg)
+            self.file.flush()
         except OSError as exc:
             self._broken = True
             self._failed(f"bus.log: {exc.strerror or exc}")
@@ -126,13 +203,14 @@ class RunLog:
         logging.getLogger().addHandler(self._events)
         if logging.getLogger().level > logging.INFO:
             logging.getLogger().setLevel(logging.INFO)
-        self._capture: tuple[can.BusABC, can.Notifier, BusCapture] | None = None
+        self._capture: tuple[CapturedBus, BusCapture] | None = None
 
-    def start_capture(self, interface: str, channel: str) -> None:
-        """Capture every frame on the bus from a connection of its own."""
-        bus = can.Bus(interface=interface, channel=channel)
-        writer = BusCapture(self.directory / "bus.log", channel, self._fail)
-        self._capture = (bus, can.Notifier(bus, [writer], timeout=0.05), writer)
+    def start_capture(self, bus: can.BusABC, channel: str | int) -> CapturedBus:
+        """The controller's connection `bus` (to `channel`), wrapped so that bus.log gets every
+        frame it sends and receives: the caller uses what this returns instead of `bus`."""
+        captured = CapturedBus(bus)
+        self._capture = (captured, BusCapture(self.directory / "bus.log", str(channel), self._fail))
+        return captured
 
     def write_setpoints(self, t: np.ndarray, position: np.ndarray, counts: np.ndarray) -> None:
         """setpoints.csv, before the run starts; `RunLogError` (the run must not start) if it cannot be."""
@@ -148,7 +226,16 @@ class RunLog:
     def start(self) -> None:
         self._writer.start()
 
+    def _drain_capture(self) -> None:
+        if self._capture is not None:
+            bus, writer = self._capture
+            messages, lost = bus.take()
+            if lost:
+                self._fail(f"bus.log: {lost} frames lost, the writer fell {CAPTURE_FRAMES} frames behind")
+            writer.write_batch(messages)
+
     def _drain(self) -> None:
+        self._drain_capture()
         done = self.records.done
         if done > self._written:
             rows = self.records.rows[self._written:done]
@@ -188,13 +275,11 @@ class RunLog:
         except OSError as exc:
             self._fail(f"feedback.csv: {exc.strerror or exc}")
         if self._capture is not None:
-            bus, notifier, writer = self._capture
-            time.sleep(0.05)                # the last frames on their way to the capture
+            self._drain_capture()
             try:
-                notifier.stop()             # stops the capture's writer too, closing bus.log
+                self._capture[1].stop()     # closes bus.log
             except OSError as exc:
                 self._fail(f"bus.log: {exc.strerror or exc}")
-            bus.shutdown()
         logging.getLogger().removeHandler(self._events)
         self._events.close()
         if self.failure is not None:
