@@ -44,6 +44,7 @@ def job_path(job_files):
     machine = machine_text(**{"interface:": "interface: socketcan", "channel:": f"channel: {CHANNEL}",
                               "cycle_time:": "cycle_time: 0.02", "waypoint_interval:": "waypoint_interval: 0.02",
                               "heartbeat_period:": "heartbeat_period: 0.5",
+                              "controller_heartbeat_period:": "controller_heartbeat_period: 0.5",
                               "feedback_timeout_cycles:": "feedback_timeout_cycles: 50"})
     return job_files(JOB, machine)
 
@@ -166,3 +167,41 @@ def test_ctrl_c_ends_in_a_controlled_stop_on_vcan0(tmp_path, job_path, bench):
         slack = 2 ** order * 0.5 / 1e8 / dt ** order
         assert np.all(diff <= limit * (1 + 1e-6) + slack), order
     np.testing.assert_array_equal(sent[-1], sent[-2])
+
+
+def test_drives_leave_operation_enabled_by_themselves_when_the_controller_is_killed(tmp_path, job_path, bench):
+    """SIGKILL: no finally, no quick stop. The drives consume the controller's heartbeat
+    (0x1016, 3 periods of 0.5 s): each faults (0x6007) with EMCY 0x8130 and goes NMT
+    pre-operational (0x1029) on its own, as a real drive does when the cable is pulled."""
+    import canopen
+
+    from orthoglide.drivers import EDS_PATH
+    from orthoglide.drivers import cia402 as ds
+
+    run = start_run(tmp_path, job_path)
+    wait_for_motion(tmp_path / "run", 40)
+    run.kill()
+    run.wait(30)
+    killed = time.monotonic()
+    time.sleep(1.5 + 3.0)                    # the consumer time, and the guest's slowness
+    network = canopen.Network()
+    network.connect(interface="socketcan", channel=CHANNEL)
+    try:
+        for node in NODES:
+            remote = network.add_node(node, str(EDS_PATH))
+            remote.sdo.RESPONSE_TIMEOUT = 5.0
+            state = ds.state_of(int.from_bytes(remote.sdo.upload(0x6041, 0), "little"))
+            assert state == "FAULT", (node, state)
+            code = int.from_bytes(remote.sdo.upload(0x603F, 0), "little")
+            assert code == ds.EMCY_HEARTBEAT, (node, hex(code))
+    finally:
+        network.disconnect()
+    bench.stop()
+    frames = read_frames(tmp_path / "run", bench.capture)
+    enabled = [i for i, f in enumerate(frames) if f[0] == 0x080]           # SYNCs: the drives were running
+    assert len(enabled) >= 40, len(enabled)
+    for node in NODES:
+        after = frames[enabled[-1]:]
+        assert (0x080 + node, bytes([0x30, 0x81])) in [(c, d[:2]) for c, d in after], f"drive {node}: no EMCY 0x8130"
+        assert (0x700 + node, bytes([ds.NMT_PRE_OPERATIONAL])) in after, f"drive {node}: not pre-operational"
+    assert time.monotonic() - killed < 120
