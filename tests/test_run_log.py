@@ -12,6 +12,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from conftest import PAPER_JOB
 
@@ -38,3 +39,44 @@ def test_a_run_log_that_cannot_be_written_stops_the_job_with_one_line(tmp_path):
     assert (tmp_path / "run" / "bus.log").stat().st_size == FILE_LIMIT
     feedback = np.genfromtxt(tmp_path / "run" / "feedback.csv", delimiter=",", skip_header=1)
     assert len(feedback) == summary["cycles"]                   # the feedback is whole up to the stop
+
+
+def test_the_capture_records_both_directions_in_order_and_keeps_nothing_per_frame(tmp_path):
+    """CapturedBus on the controller's own virtual connection: what it sent and what it
+    received, in order, directions marked; 20,000 sends leave no block allocated; a
+    writer that falls a whole ring behind is a failure of the run log, not silence."""
+    import can
+
+    from orthoglide.drivers import frames
+    from orthoglide.servo.runlog import CapturedBus, RunLog, RunLogError
+    from orthoglide.servo.state import CycleRecords
+
+    failures = []
+    runlog = RunLog(tmp_path, CycleRecords(1), on_failure=failures.append)
+    peer = can.Bus(interface="virtual", channel="capture-test")
+    bus = runlog.start_capture(can.Bus(interface="virtual", channel="capture-test"), "capture-test")
+    assert isinstance(bus, CapturedBus)
+    sync = frames.sync_message()
+    rpdo = frames.message(0x201, bytes(range(6)))
+    bus.send(rpdo)
+    peer.send(frames.message(0x181, b"\x37\x12\x01\x02\x03\x04"))
+    assert bus.recv(1.0).arbitration_id == 0x181
+    bus.send(sync)
+    messages, lost = bus.take()
+    assert lost == 0
+    assert [(m.arbitration_id, bytes(m.data), m.is_rx) for m in messages] == [
+        (0x201, bytes(range(6)), False), (0x181, b"\x37\x12\x01\x02\x03\x04", True), (0x080, b"", False)]
+    peer.shutdown()                           # no receiver whose queue would grow
+    for _ in range(1000):                     # warm up whatever python-can caches
+        bus.send(rpdo)
+    bus.take()
+    before = sys.getallocatedblocks()
+    for _ in range(20_000):
+        bus.send(rpdo)
+    assert sys.getallocatedblocks() - before < 100          # nothing kept per frame (20,000 sent)
+    for _ in range(len(bus._time)):           # the ring comes round before the writer takes it
+        bus.send(sync)
+    bus.shutdown()
+    with pytest.raises(RunLogError, match=r"bus.log: \d+ frames lost"):
+        runlog.close({})
+    assert failures and "frames lost" in failures[0]
