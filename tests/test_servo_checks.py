@@ -88,7 +88,7 @@ def test_a_fault_statusword_of_one_drive_stops_the_loop_without_its_emcy(rig):
         sims.inject(2, 'drive_fault')
     result, records = run_loop(group, counts, fault)
     assert result.outcome is Outcome.FAULT
-    assert result.reason.startswith("drive 2: statusword 0x") and result.reason.endswith("says FAULT"), result.reason
+    assert result.reason.startswith("drive 2 (slider_a): statusword 0x") and "says FAULT" in result.reason, result.reason
     assert not group.faults.log                          # no EMCY: the statusword alone told it
     assert result.stop_cycle < 300 + 50                  # within a few cycles of the fault
 
