@@ -11,7 +11,7 @@ survivor is a bug no test would catch, or an equivalent change (the README expla
 those that are).
 
 Operators: a comparison's boundary (< and <=, > and >=) and its sense (== and !=,
-in and not in); and / or; np.any / np.all; + and -; a whole-number constant 0 <-> 1 and
+in and not in); and / or; any / all (np.any(x) and x.any()); + and -; a whole-number constant 0 <-> 1 and
 n -> n + 1; `not x` -> `x`; a `raise` -> `pass` (a refusal that no longer refuses); an
 `if` whose test is forced False (a check that no longer runs); np.clip(x, ...) -> x.
 
@@ -45,7 +45,7 @@ class Target:
 
 
 TARGETS = (
-    Target("loop checks", "controller/servo/loop.py", ("ServoLoop.run",),
+    Target("loop checks", "controller/servo/loop.py", ("ServoLoop.run", "ServoLoop._run", "status_problem"),
            ("tests/test_servo_checks.py", "tests/test_run.py")),
     Target("validation", "controller/stream/validate.py", ("encode", "validate"),
            ("tests/test_setpoints.py", "tests/test_validation.py", "tests/test_joint_limits.py")),
@@ -109,13 +109,12 @@ def _sites(node: ast.AST):
         def apply(n, other=other):
             n.op = other()
         yield f"{type(node.op).__name__} -> {other.__name__}", apply
-    elif isinstance(node, ast.Attribute) and node.attr in ("any", "all") and isinstance(node.value, ast.Name) \
-            and node.value.id == "np":
+    elif isinstance(node, ast.Attribute) and node.attr in ("any", "all"):      # np.any(x) and x.any()
         other = "all" if node.attr == "any" else "any"
 
         def apply(n, other=other):
             n.attr = other
-        yield f"np.{node.attr} -> np.{other}", apply
+        yield f"{node.attr} -> {other}", apply
     elif isinstance(node, ast.BinOp) and isinstance(node.op, (ast.Add, ast.Sub)):
         other = ast.Sub if isinstance(node.op, ast.Add) else ast.Add
 
