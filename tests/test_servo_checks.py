@@ -115,3 +115,13 @@ def test_missing_feedback_of_one_drive_stops_the_loop_after_the_timeout(rig):
     assert result.outcome is Outcome.FAULT
     assert result.reason.startswith("drive 1: no feedback for"), result.reason
     assert 300 + 50 <= result.stop_cycle < 300 + 80
+
+
+def test_a_run_that_would_outlast_its_records_stops_as_a_fault_before_overflowing_them(rig):
+    sims, group, counts = rig
+    targets = (np.asarray(counts, np.int64)[None, :] + SLOPE * np.arange(500)[:, None]).astype(np.int32)
+    records = CycleRecords(200)
+    checks = AxisChecks(("table", "slider_a", "slider_b"), np.full(3, COUNTS_PER_METER), np.full(3, LOOP_LIMIT), 100)
+    result = ServoLoop(group, targets, 0.001, checks, records, StopRequest(), lambda row: targets[row:row + 1]).run()
+    assert result.outcome is Outcome.FAULT and result.reason == "the run outlasted its log capacity"
+    assert result.stop_cycle == 200 and records.done == 200

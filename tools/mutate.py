@@ -46,7 +46,7 @@ class Target:
 
 TARGETS = (
     Target("loop checks", "controller/servo/loop.py", ("ServoLoop.run", "ServoLoop._run", "status_problem"),
-           ("tests/test_servo_checks.py", "tests/test_run.py")),
+           ("tests/test_servo_checks.py", "tests/test_run.py", "tests/test_run_real_drives.py")),
     Target("validation", "controller/stream/validate.py", ("encode", "validate"),
            ("tests/test_setpoints.py", "tests/test_validation.py", "tests/test_joint_limits.py")),
     Target("stream follow", "controller/stream/setpoints.py", ("follow", "_keep_in_travel", "needed_time_scale"),
