@@ -125,3 +125,17 @@ def test_a_run_that_would_outlast_its_records_stops_as_a_fault_before_overflowin
     result = ServoLoop(group, targets, 0.001, checks, records, StopRequest(), lambda row: targets[row:row + 1]).run()
     assert result.outcome is Outcome.FAULT and result.reason == "the run outlasted its log capacity"
     assert result.stop_cycle == 200 and records.done == 200
+
+
+@pytest.mark.parametrize("statusword,fatal,words", [
+    (0x1237, 0, None),                                                       # running, following
+    (0x0233, 0, "says SWITCHED ON, not OPERATION ENABLED"),
+    (0x3237, 0, "says following error (bit 13)"),
+    (0x12B7, 0x0080, "has bit 7 (warning) set, which the machine file marks fatal"),
+    (0x9AB7, 0x8880, "has bit 7 (warning), bit 11 (internal limit active), bit 15 (manufacturer-specific) set"),
+    (0x12B7, 0x0800, None),                                                  # a warning not marked fatal
+])
+def test_a_statusword_problem_is_named_in_words(statusword, fatal, words):
+    from orthoglide.servo.loop import status_problem
+    said = status_problem(statusword, fatal)
+    assert said is None if words is None else (said.startswith(f"statusword 0x{statusword:04X} ") and words in said)
