@@ -130,14 +130,15 @@ def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None)
                               int(round(drive.following_error * drive.counts_per_meter)))
         except ValueError as exc:
             report.problems.append(f"drive {drive.node_id} ({drive.name}) cannot be configured: {exc}")
-    report.add("bus load", bus_load_fact(machine, cyclic_frames(machine)))
+    frames = cyclic_frames(machine)
+    report.add("bus load", bus_load_fact(machine, frames))
     bus = machine.bus
     report.add("watchdog", f"every drive stops {HEARTBEAT_TIMEOUT_PERIODS * bus.controller_heartbeat_period:g} s "
                            f"after the controller's last heartbeat (node {bus.controller_node_id}, every "
                            f"{bus.controller_heartbeat_period:g} s)" if bus.controller_node_id is not None else
                "none: bus.controller_node_id is not set, a drive holds its last target if the controller dies")
     try:
-        bus_load(job)
+        bus_load(job, frames)
     except BusLoadError as exc:
         report.problems.append(str(exc))
     return report

@@ -141,7 +141,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         runlog.write_setpoints(stream.t, stream.position, targets)
         summary["tool_events"] = _tool_events(stream)             # logged only: no outputs are wired yet
         runlog.start()                                            # feedback flushed as it comes
-        loop = ServoLoop(group, np.concatenate([targets, np.repeat(targets[-1:], HOLD_CYCLES, axis=0)]),
+        loop = ServoLoop(group, _held(targets),
                          machine.motion.cycle_time, _axis_checks(machine), records, stop,
                          lambda row: stop_targets(machine, stream, row))
         stack.enter_context(_signals(stop))
@@ -205,7 +205,11 @@ def stop_targets(machine: Machine, stream: sp.Setpoints, row: int) -> np.ndarray
     last = min(max(row, 0), len(stream.position) - 1)
     ramp = controlled_stop(machine, stream.position[last], stream.velocity[last], stream.acceleration[last])
     log.info("controlled stop from stream row %d: %d cycles of ramp", last, len(ramp))
-    counts = encode(machine, ramp)
+    return _held(encode(machine, ramp))
+
+
+def _held(counts: np.ndarray) -> np.ndarray:
+    """Targets followed by their last row `HOLD_CYCLES` more times: the drives settle before they are disabled."""
     return np.concatenate([counts, np.repeat(counts[-1:], HOLD_CYCLES, axis=0)])
 
 
