@@ -130,6 +130,11 @@ def test_check_and_run_report_one_bus_load_counting_every_frame(job_files, tmp_p
     assert {m.arbitration_id for m in beats} == {0x701, 0x702, 0x703, 0x77F}
     kinds = collections.Counter(m.arbitration_id for m in cyclic if m not in beats)
     assert set(kinds) == {SYNC, 0x181, 0x182, 0x183, 0x201, 0x202, 0x203}, kinds
+    # a drive's TPDO answers its SYNC, and on a loaded machine lands after the next ones:
+    # count the answers from the first SYNC to the end of the log
+    answers = collections.Counter(m.arbitration_id for m in messages[syncs[0]:]
+                                  if m.arbitration_id in (0x181, 0x182, 0x183))
+    kinds.update({tpdo: answers[tpdo] - kinds[tpdo] for tpdo in answers})
     assert all(len(syncs) - 1 <= n <= len(syncs) for n in kinds.values()), kinds  # the window's two ends
     seconds = cyclic[-1].timestamp - cyclic[0].timestamp
     assert abs(len(beats) - 4 * seconds / 0.1) <= 6, (len(beats), seconds)
