@@ -12,20 +12,20 @@ that the loop itself only sends frames and polls arrays (see `feedback`):
   - `DriveGroup`: the machine's drives brought up and down together, with the
     `feedback.Feedback` and `feedback.Faults` that the bus thread fills for the loop.
 
-The cyclic hot path stays out of canopen: the loop sends `frames.Rpdo1Stream` frames
-and the SYNC straight through python-can. Sketch (`bus` is the bus given to the group):
+The cyclic hot path stays out of canopen and its threads: in `cyclic()` the loop sends
+the RPDO1s, SYNC and the controller's heartbeat (`send_targets`) and reads the bus
+itself (`receive`). Sketch (`bus` is the bus given to the group):
 
     counts = group.bring_up()                     # actual positions; the first targets
-    streams = group.streams(targets)              # (N, drives) int32, before the job
     group.feedback.reset()                        # TPDO k answers SYNC k
-    for k in range(N):
-        ...wait for the cycle's start...
-        for stream in streams:
-            bus.send(stream.frame(k))
-        bus.send(group.sync)
-        if group.faults.poll(time.monotonic()):   # int: faults recorded so far
-            ...stop: group.faults.first says which drive and why...
-        ...check group.feedback.received_cycle and .position_actual_value...
+    with group.cyclic():
+        for k in range(N):
+            ...wait for the cycle's start...
+            group.send_targets(targets[k])        # (drives,) counts
+            group.receive()
+            if group.faults.poll(time.monotonic()):   # int: faults recorded so far
+                ...stop: group.faults.first says which drive and why...
+            ...check group.feedback.received_cycle and .position_actual_value...
     group.bring_down()
 """
 
@@ -34,6 +34,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Sequence
 
@@ -396,6 +397,19 @@ class DriveGroup:
             drive.node.emcy.add_callback(lambda emcy, n=drive.id: self.faults.on_emcy(n, emcy))
             drive.node.nmt.add_heartbeat_callback(lambda state, n=drive.id: self.faults.on_heartbeat(n, state))
         self.network.listeners.append(self.feedback)
+        self._rpdo = np.zeros(len(self.drives), self.rpdo_layout.dtype)        # the cyclic frames' payloads
+        self._rpdo_view = memoryview(self._rpdo.view(np.uint8))
+        n = self.rpdo_layout.nbytes
+        self._rpdo_bytes = [(n * i, n * (i + 1)) for i in range(len(self.drives))]
+        self._rpdo_messages = [frames.message(frames.RPDO1 + node_id, bytes(n)) for node_id in self.node_ids]
+        self._tpdo_nodes = {frames.TPDO1 + node_id: node_id for node_id in self.node_ids}
+        self._emcy_nodes = {frames.EMCY + node_id: node_id for node_id in self.node_ids}
+        self._heartbeat_nodes = {frames.HEARTBEAT + node_id: node_id for node_id in self.node_ids}
+        self._heartbeat_message = (frames.message(frames.HEARTBEAT + controller_node_id,
+                                                  frames.encode_heartbeat(ds.NMT_OPERATIONAL))
+                                   if controller_node_id is not None else None)
+        self._heartbeat_every = 0
+        self._cycles = 0
 
     def frames_per_cycle(self) -> tuple:
         """Every frame this configuration puts on the bus, per cycle (see `busload.csp_frames`)."""
@@ -405,10 +419,10 @@ class DriveGroup:
                                                        if self.controller_node_id is not None else None),
                           rpdo_bytes=self.rpdo_layout.nbytes, tpdo_bytes=self.tpdo_layout.nbytes)
 
-    def open(self) -> DriveGroup:
+    def open(self, heartbeat: bool = True) -> DriveGroup:
         """Start receiving and, with a controller node id, producing the controller's heartbeat."""
-        self.network.connect()          # only starts the notifier: the bus is already open
-        if self.controller_node_id is not None:
+        self.network.notifier = can.Notifier(self.bus, self.network.listeners, self.network.NOTIFIER_CYCLE)
+        if heartbeat and self.controller_node_id is not None:
             self._heartbeat = self.network.send_periodic(
                 frames.HEARTBEAT + self.controller_node_id, frames.encode_heartbeat(ds.NMT_OPERATIONAL),
                 self.controller_heartbeat_period)
@@ -480,22 +494,31 @@ class DriveGroup:
         """Quick stop every drive by SDO (stop sending enabling RPDOs first)."""
         self._each(Cia402Drive.quick_stop)
 
-    def streams(self, target_positions: np.ndarray,
-                controlword: int = ds.CW_ENABLE_OPERATION) -> tuple[frames.Rpdo1Stream, ...]:
-        """RPDO1 frames of a whole job: target_positions is (cycles, drives) counts."""
-        targets = np.asarray(target_positions)
-        if targets.ndim != 2 or targets.shape[1] != len(self.drives):
-            raise ValueError(f"target positions must be (cycles, {len(self.drives)}), got {targets.shape}")
-        return tuple(frames.Rpdo1Stream(node_id, targets[:, i], controlword, self.rpdo_layout)
-                     for i, node_id in enumerate(self.node_ids))
+    # ------------------------------------------------------------ the cyclic phase
+    @contextmanager
+    def cyclic(self):
+        """The cyclic phase: the caller's thread alone on the bus, no thread of python-can's or canopen's.
 
-    # ------------------------------------------------------------ what the cyclic loop calls
-    def load(self, target_positions: np.ndarray, controlword: int = ds.CW_ENABLE_OPERATION) -> None:
-        """Encode the RPDO1 frames of (cycles, drives) target counts for `send_cycle` (before the loop)."""
-        self._streams = self.streams(target_positions, controlword)
+        canopen's notifier (which receives for SDO, EMCY and heartbeats) and python-can's
+        heartbeat task stop; the loop reads the bus itself (`receive`) and sends the
+        controller's heartbeat with its cycles (`send_targets`), so a stalled loop is seen
+        by the drives' heartbeat consumers. Both are started again afterwards, for the
+        quick stop and bring-down by SDO.
+        """
+        heartbeat = self._heartbeat is not None
+        self.close()
+        self._cycles = 0
+        self._heartbeat_every = (max(1, round(self.controller_heartbeat_period / self.cycle_time))
+                                 if heartbeat else 0)
+        try:
+            yield self
+        finally:
+            self._heartbeat_every = 0
+            self.open(heartbeat=heartbeat)
 
-    def send_cycle(self, row: int) -> None:
-        """One cycle on the bus: every drive's RPDO1 of `row` of the loaded targets, then SYNC.
+    def send_targets(self, targets: np.ndarray, controlword: int = ds.CW_ENABLE_OPERATION) -> None:
+        """One cycle on the bus: every drive's RPDO1 carrying its target (counts), SYNC, and
+        every `controller_heartbeat_period` the controller's heartbeat.
 
         A frame the bus refuses with `can.CanOperationError` (on SocketCAN: ENOBUFS, or
         "Transmit buffer full", when the adapter's transmit queue is full) is sent again
@@ -504,9 +527,30 @@ class DriveGroup:
         pace, so a short burst is absorbed within the cycle, a dead bus is a fault.
         """
         self._retry_until = 0.0
-        for stream in self._streams:
-            self._send(stream.frame(row))
+        payload = self._rpdo
+        payload["controlword"] = controlword
+        payload["target_position"] = targets
+        for msg, (start, stop) in zip(self._rpdo_messages, self._rpdo_bytes):
+            msg.data = self._rpdo_view[start:stop].tobytes()
+            self._send(msg)
         self._send(self.sync)
+        if self._heartbeat_every:
+            if self._cycles % self._heartbeat_every == 0:
+                self._send(self._heartbeat_message)
+            self._cycles += 1
+
+    def receive(self) -> None:
+        """Everything the bus holds, non-blocking, into `feedback` and `faults` (the cyclic phase's reader)."""
+        bus, tpdo, emcy, heartbeat = self.bus, self._tpdo_nodes, self._emcy_nodes, self._heartbeat_nodes
+        while (msg := bus.recv(0)) is not None:
+            cob = msg.arbitration_id
+            if cob in tpdo:
+                self.feedback.on_message_received(msg)
+            elif cob in emcy and len(msg.data) >= 3:
+                code, register = frames.decode_emcy(bytes(msg.data[:8]).ljust(8, b"\0"))
+                self.faults.on_emcy_code(emcy[cob], code, register)
+            elif cob in heartbeat and msg.data:
+                self.faults.on_heartbeat(heartbeat[cob], msg.data[0] & 0x7F)
 
     def _send(self, msg: can.Message) -> None:
         try:

@@ -93,9 +93,12 @@ class Faults:
         return self.count
 
     def on_emcy(self, node_id: int, emcy: EmcyError) -> None:
-        if emcy.code & 0xFF00:                          # 0x00xx: error reset or no error
+        self.on_emcy_code(node_id, emcy.code, emcy.register)
+
+    def on_emcy_code(self, node_id: int, code: int, register: int) -> None:
+        if code & 0xFF00:                               # 0x00xx: error reset or no error
             with self._lock:
-                self._record(node_id, 'emcy', emcy.code, emcy.register, time.monotonic())
+                self._record(node_id, 'emcy', code, register, time.monotonic())
 
     def on_heartbeat(self, node_id: int, nmt_state: int) -> None:
         now = time.monotonic()

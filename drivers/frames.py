@@ -7,14 +7,13 @@ drive and the tests encode them one way. SDO frames are left to python-canopen.
 RPDO1 is controlword (0x6040, u16) + target position (0x607A, i32), TPDO1 is statusword
 (0x6041, u16) + position actual value (0x6064, i32): 6 bytes each, little-endian. Their
 layouts are `pdo.PdoLayout`s read from the object dictionary (the project's EDS by
-default, a drive's own when given), so a whole job's RPDOs are encoded in one
-vectorised step before it starts and a TPDO is decoded by copying its bytes into a
-record array of the layout's dtype.
+default, a drive's own when given), so a cycle's RPDOs are encoded by assigning the
+targets to a record array of the layout's dtype and a TPDO is decoded by copying its
+bytes into one.
 
-Hot path: `Rpdo1Stream.frame(cycle)` points one reusable `can.Message` at that cycle's
-6 bytes of a prebuilt buffer; the loop only calls `bus.send(...)` on it. Messages carry
-`bytes`, not `bytearray`: python-can's virtual bus deep-copies each message for each
-receiver, and copying `bytes` is free where a `bytearray` costs about 2.5 us more.
+Messages carry `bytes`, not `bytearray`: python-can's virtual bus deep-copies each
+message for each receiver, and copying `bytes` is free where a `bytearray` costs about
+2.5 us more.
 """
 
 from __future__ import annotations
@@ -68,22 +67,6 @@ def decode_tpdo1(data: bytes) -> tuple[int, int]:
     return _PDO1.unpack(data)
 
 
-def encode_rpdo1_array(controlword: int, target_positions: np.ndarray,
-                       layout: PdoLayout = RPDO1_LAYOUT) -> bytes:
-    """The RPDO1 payloads of N cycles at once: 6 * N bytes, cycle k at [6k, 6k + 6)."""
-    targets = np.asarray(target_positions)
-    if targets.ndim != 1 or targets.dtype.kind not in "iu":
-        raise TypeError(f"target positions must be a 1-D integer array, got {targets.dtype} "
-                        f"of shape {targets.shape}")
-    if targets.size and (targets.min() < INT32.min or targets.max() > INT32.max):
-        raise ValueError("target positions outside int32")
-    if not 0 <= controlword <= 0xFFFF:
-        raise ValueError(f"controlword must be u16, got {controlword!r}")
-    if not targets.size:
-        return b""
-    return layout.encode({"controlword": controlword, "target_position": targets})
-
-
 def encode_nmt(command: int, node_id: int) -> bytes:
     """NMT node control: command specifier, node id (0 = all nodes)."""
     return bytes((command, node_id))
@@ -115,24 +98,3 @@ def message(cob_id: int, data: bytes = b"") -> can.Message:
 def sync_message() -> can.Message:
     """The SYNC frame (no counter: 0x1019 absent), to send as it is every cycle."""
     return message(SYNC)
-
-
-class Rpdo1Stream:
-    """The RPDO1 frames of one node for a whole job, encoded before the job starts."""
-
-    def __init__(self, node_id: int, target_positions: np.ndarray, controlword: int,
-                 layout: PdoLayout = RPDO1_LAYOUT):
-        """Encode target_positions (N,) counts with one controlword for every cycle."""
-        self.node_id = node_id
-        self.nbytes = layout.nbytes
-        self.payload = encode_rpdo1_array(controlword, target_positions, layout)
-        self.cycles = len(self.payload) // self.nbytes
-        self.message = message(RPDO1 + node_id, bytes(self.nbytes))
-
-    def frame(self, cycle: int) -> can.Message:
-        """The reusable message, now carrying `cycle`'s payload: pass it to bus.send."""
-        if not 0 <= cycle < self.cycles:
-            raise IndexError(f"cycle {cycle} outside the stream's 0..{self.cycles - 1}")
-        start = self.nbytes * cycle
-        self.message.data = self.payload[start:start + self.nbytes]
-        return self.message

@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing
 import signal
 import threading
 import time
@@ -664,3 +665,38 @@ def serve(interface: str, channel: str, node_ids: Sequence[int], *,
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0 if drives.failure is None else 1
+
+
+class SimulatedDrivesProcess:
+    """`SimulatedDrives` in a process of their own (spawned), from `__enter__` until `__exit__`.
+
+    So that the controller's measurements are of the controller: on a bus that crosses
+    processes (`local`, `socketcan`), the simulation takes no time from its interpreter.
+    """
+
+    def __init__(self, interface: str, channel: str, node_ids: Sequence[int], **options):
+        context = multiprocessing.get_context("spawn")
+        self._ready, self._done = context.Event(), context.Event()
+        self._process = context.Process(target=_serve_simulated, name="orthoglide-sim-drives", daemon=True,
+                                        args=(interface, channel, tuple(node_ids), options, self._ready, self._done))
+
+    def __enter__(self) -> SimulatedDrivesProcess:
+        self._process.start()
+        while not self._ready.wait(0.05):
+            if not self._process.is_alive():
+                raise RuntimeError(f"the simulated drives did not start (exit code {self._process.exitcode})")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
+        self._process.join(5.0)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join()
+
+
+def _serve_simulated(interface, channel, node_ids, options, ready, done) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)        # the controller decides when they stop
+    with SimulatedDrives(interface, channel, node_ids, **options):
+        ready.set()
+        done.wait()

@@ -34,16 +34,18 @@ class Machine:
     capture: can.BusABC
 
     def run(self, targets, cycles, start=0, period=0.001):
-        """Cycles start .. start + cycles - 1 of `targets` as the servo loop sends them (the group's
-        `load` and `send_cycle` on the production cycle clock), polling faults each cycle."""
+        """Cycles start .. start + cycles - 1 of `targets` as the servo loop sends them (in the
+        group's cyclic phase, on the production cycle clock), reading the bus and polling faults
+        each cycle."""
         group = self.group
-        group.load(targets)
         clock = CycleClock(period, capacity=cycles)
-        clock.start()
-        for k in range(start, start + cycles):
-            clock.wait_next()
-            group.send_cycle(k)
-            group.poll_faults(time.monotonic())
+        with group.cyclic():
+            clock.start()
+            for k in range(start, start + cycles):
+                clock.wait_next()
+                group.send_targets(targets[k])
+                group.receive()
+                group.poll_faults(time.monotonic())
         return start + cycles - 1
 
     def settle(self, cycle, nodes=NODES, timeout=1.0):

@@ -39,35 +39,6 @@ def test_dtypes_are_the_pdo_layouts():
     assert (record["statusword"][0], record["position_actual_value"][0]) == (0x0237, -5)
 
 
-def test_vectorised_encoder_equals_the_per_frame_one():
-    targets = np.array([0, 1, -1, 2**31 - 1, -2**31, 123456789], np.int32)
-    buffer = frames.encode_rpdo1_array(0x000F, targets)
-    assert buffer == b"".join(frames.encode_rpdo1(0x000F, int(t)) for t in targets)
-
-
-@pytest.mark.parametrize("targets, error", [
-    (np.array([0, 2**31], np.int64), ValueError),
-    (np.array([0.0, 1.0]), TypeError),
-    (np.zeros((2, 3), np.int32), TypeError),
-])
-def test_vectorised_encoder_refuses_what_is_not_int32_counts(targets, error):
-    with pytest.raises(error):
-        frames.encode_rpdo1_array(0x000F, targets)
-
-
-def test_stream_frames_carry_each_cycles_bytes_in_one_reused_message():
-    targets = np.array([10, -20, 30], np.int32)
-    stream = frames.Rpdo1Stream(2, targets, 0x000F)
-    first = stream.frame(0)
-    assert (first.arbitration_id, first.is_extended_id, first.dlc) == (0x202, False, 6)
-    for k, target in enumerate(targets):
-        msg = stream.frame(k)
-        assert msg is first and isinstance(msg.data, bytes)
-        assert msg.data == frames.encode_rpdo1(0x000F, int(target))
-    with pytest.raises(IndexError):
-        stream.frame(3)
-
-
 def test_sync_is_an_empty_frame_at_0x080():
     sync = frames.sync_message()
     assert (sync.arbitration_id, sync.dlc, bytes(sync.data), sync.is_extended_id) == (0x080, 0, b"", False)

@@ -48,11 +48,13 @@ class Bench:
                                 timeout=0.5, boot_timeout=0.5, **options).open()
         return self.group
 
-    def cycles(self, n, start=0, streams=None):
-        for k in range(start, start + n):
-            for stream in streams or ():
-                self.bus.send(stream.frame(k))
-            self.bus.send(SYNC)
+    def cycles(self, n, targets=None):
+        """n cycles of SYNC, and with `targets` (counts) the group's RPDO1s holding them."""
+        for _ in range(n):
+            if targets is None:
+                self.bus.send(SYNC)
+            else:
+                self.group.send_targets(targets)
             time.sleep(0.001)
 
     def frames(self):
@@ -143,10 +145,9 @@ def test_bring_up_disables_every_other_pdo_and_the_bus_carries_what_the_load_cou
     bench = benches(path)
     group = bench.open_group()
     counts = group.bring_up()
-    streams = group.streams(np.repeat(counts[None, :], 600, axis=0))
     group.feedback.reset()
     bench.frames()
-    bench.cycles(600, streams=streams)
+    bench.cycles(600, targets=counts)
     seen = bench.frames()
     group.bring_down()
     window = [f for f in seen if f[0] != frames.NMT and f[0] & 0x780 != frames.SDO_REQUEST
@@ -236,8 +237,7 @@ def test_drives_leave_operation_enabled_when_the_controllers_heartbeat_stops(ben
     bench = benches(IPOS)
     group = bench.open_group()
     counts = group.bring_up()
-    streams = group.streams(np.repeat(counts[None, :], 200, axis=0))
-    bench.cycles(200, streams=streams)
+    bench.cycles(200, targets=counts)
     assert {d.state for d in bench.sims.drives.values()} == {'OPERATION ENABLED'}
     group._heartbeat.stop()                                     # the controller dies
     stopped = time.monotonic()

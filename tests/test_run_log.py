@@ -48,33 +48,35 @@ def test_the_capture_records_both_directions_in_order_and_keeps_nothing_per_fram
     import can
 
     from orthoglide.drivers import frames
-    from orthoglide.servo.runlog import CapturedBus, RunLog, RunLogError
+    from orthoglide.servo.runlog import FRAME, CapturedBus, FrameReader, RunLog, RunLogError
+    from orthoglide.servo.shared import Ring
     from orthoglide.servo.state import CycleRecords
 
     failures = []
     runlog = RunLog(tmp_path, CycleRecords(1), on_failure=failures.append)
+    ring = Ring(FRAME, 1 << 12)
+    runlog.capture(ring, "capture-test")
     peer = can.Bus(interface="virtual", channel="capture-test")
-    bus = runlog.start_capture(can.Bus(interface="virtual", channel="capture-test"), "capture-test")
-    assert isinstance(bus, CapturedBus)
+    bus = CapturedBus(can.Bus(interface="virtual", channel="capture-test"), ring)
+    reader = FrameReader(ring)
     sync = frames.sync_message()
     rpdo = frames.message(0x201, bytes(range(6)))
     bus.send(rpdo)
     peer.send(frames.message(0x181, b"\x37\x12\x01\x02\x03\x04"))
     assert bus.recv(1.0).arbitration_id == 0x181
     bus.send(sync)
-    messages, lost = bus.take()
+    messages, lost = reader.take()
     assert lost == 0
     assert [(m.arbitration_id, bytes(m.data), m.is_rx) for m in messages] == [
         (0x201, bytes(range(6)), False), (0x181, b"\x37\x12\x01\x02\x03\x04", True), (0x080, b"", False)]
     peer.shutdown()                           # no receiver whose queue would grow
     for _ in range(1000):                     # warm up whatever python-can caches
         bus.send(rpdo)
-    bus.take()
     before = sys.getallocatedblocks()
     for _ in range(20_000):
         bus.send(rpdo)
     assert sys.getallocatedblocks() - before < 100          # nothing kept per frame (20,000 sent)
-    for _ in range(len(bus._time)):           # the ring comes round before the writer takes it
+    for _ in range(ring.capacity):            # the ring comes round before the writer takes it
         bus.send(sync)
     bus.shutdown()
     with pytest.raises(RunLogError, match=r"bus.log: \d+ frames lost"):

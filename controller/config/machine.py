@@ -94,6 +94,7 @@ class Bus:
     controller_node_id: int | None = None           # the controller's heartbeat, None: none
     controller_heartbeat_period: float = 0.1        # s; each drive consumes it (0x1016)
     nmt_reset: str = "communication"                # at bring-up: communication, node or none
+    simulated_drives: bool = False                  # `run` starts simulated drives on the bus
 
 
 @dataclass(frozen=True)
@@ -305,6 +306,7 @@ def _bus(root: Section, drives: tuple[Drive, ...]) -> Bus:
         _controller_node_id(bus, drives),
         bus.number("controller_heartbeat_period", 0.1, above=0.0, unit="s"),
         bus.string("nmt_reset", "communication", choices=tuple(NMT_RESETS)),
+        bus.boolean("simulated_drives", False),
     )
     try:
         watchdog_configuration(result.controller_node_id, HEARTBEAT_TIMEOUT_PERIODS * result.controller_heartbeat_period)

@@ -9,18 +9,21 @@ The order is the safety argument:
   4. only then are the drives enabled and the servo loop started;
   5. whatever happens, the drives are disabled and the run log is closed.
 
-With the `virtual` bus, three simulated drives run in this process on the same channel,
-so a new user sees the whole job run with nothing attached; with `socketcan`, the drives
-are whatever answers on the channel: real ones, or `orthoglide sim-drives`.
+The servo side (bring-up, the loop, bring-down) owns the bus in a process of its own
+(`orthoglide.servo.process`); this process plans, validates, produces the setpoints,
+writes the run log and forwards stop requests. With the machine file's
+`simulated_drives`, three simulated drives answer on the bus from a process of their
+own, so a new user sees the whole job run with nothing attached; otherwise the drives
+are whatever answers on the channel: real ones, or `orthoglide sim-drives`. With
+python-can's `virtual` bus (whose frames stay in one process) the servo side and the
+simulated drives run in threads of this process.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import gc
 import logging
 import signal
-import sys
 import threading
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
@@ -32,22 +35,34 @@ import numpy as np
 
 from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
-from orthoglide.drivers.drive import DriveError, DriveGroup
-from orthoglide.drivers.sim_drive import SimulatedDrives
 from orthoglide.drivers.busload import BusLoadError
+from orthoglide.drivers.sim_drive import SimulatedDrives, SimulatedDrivesProcess
 from orthoglide.run.checks import bus_load, bus_load_fact, check_job, tool_event_cycles
-from orthoglide.servo.clock import realtime_restore, realtime_setup
-from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome, ServoLoop, StopRequest
-from orthoglide.servo.runlog import RunLog
+from orthoglide.servo.commands import COMMAND, Command, CommandSlot
+from orthoglide.servo.feed import SETPOINT
+from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome
+from orthoglide.servo.process import ServoProcess, ServoSpec, ServoThread, drive_group, open_bus, stop_all
+from orthoglide.servo.runlog import CAPTURE_FRAMES, FRAME, RunLog
+from orthoglide.servo.shared import Ring, Slot
 from orthoglide.servo.state import CycleRecords, Watch
 from orthoglide.stream import setpoints as sp
-from orthoglide.stream.stop import controlled_stop
+from orthoglide.stream.stop import held
 from orthoglide.stream.validate import decode, encode
 
 log = logging.getLogger(__name__)
 
-HOLD_CYCLES = 20              # cycles the final position is held before the drives are disabled
+#: The interfaces a fresh process knows (python-can's own and those of installed packages'
+#: entry points), less `virtual`, whose frames stay in one process: the servo side runs
+#: in a process of its own on these, and in a thread of this one on any other (such as an
+#: interface the program registered at run time, which a spawned process would not know).
+CROSS_PROCESS = frozenset(can.interfaces.BACKENDS) - {"virtual"}
+
 PROGRESS_PERIOD = 0.25        # s between two calls of the progress callback
+STATE_RING_SECONDS = 10.0     # of cycles the state ring holds: how far the run log's writer may lag
+SETPOINT_RING_SECONDS = 2.0   # of cycles the producer keeps ahead of the loop
+PRODUCER_PERIOD = 0.05        # s between two refills of the setpoint ring
+RECEIVE_POLL = 0.005          # s: how often the main thread forwards requests while it waits
+FINISH_TIMEOUT = 10.0         # s the servo side has to end after the run before it is killed
 LATE_THRESHOLD = 0.1          # of a cycle: a release later than this is late (as the cycle clock counts)
 
 
@@ -82,52 +97,57 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
             realtime: bool = True, simulated: SimulatedDrives | None = None) -> RunResult:
     """Run the job; `RunRefused` before anything moves, `RunFailed` on a fault.
 
-    On the virtual bus the simulated drives are started here, unless the caller passes
-    its own started `simulated` drives (tests do, to inject faults). `progress` is called
-    from a thread of its own about every `PROGRESS_PERIOD` while the loop runs.
+    The servo side (`orthoglide.servo.process`) owns the bus: in a process of its own,
+    or, on the `virtual` bus, in a thread of this one. On the virtual bus the simulated
+    drives are started here, unless the caller passes its own started `simulated`
+    drives (tests do, to inject faults); with `bus.simulated_drives` on a bus that
+    crosses processes, they run in a process of their own. `progress` is called from a
+    thread of its own about every `PROGRESS_PERIOD` while the loop runs.
     """
     machine = job.machine
     report = check_job(job, machine.home)                         # 1: before any bus is opened
     if not report.ok:
         raise RunRefused("; ".join(report.problems))
     plan = report.plan
-    stop = StopRequest()
     log_dir = Path(log_dir)
-    records = CycleRecords(_capacity(job, plan))
+    arguments = bus_arguments(machine, interface, channel)
+    summary = {"job": str(Path(job.file).resolve()), "machine": str(Path(machine.file).resolve()),
+               "bus": arguments,
+               "outcome": Outcome.REFUSED.value, "reason": "the run did not start"}
+    cycle = machine.motion.cycle_time
     with ExitStack() as stack:
-        runlog = RunLog(log_dir, records, on_failure=stop)      # a log that cannot be written stops the job
-        arguments = bus_arguments(machine, interface, channel)
-        summary = {"job": str(Path(job.file).resolve()), "machine": str(Path(machine.file).resolve()),
-                   "bus": arguments,
-                   "outcome": Outcome.REFUSED.value, "reason": "the run did not start"}
+        shared = stack.enter_context(_Shared(_capacity(cycle), int(SETPOINT_RING_SECONDS / cycle)))
+        requests = _Requests(shared.commands)
+        runlog = RunLog(log_dir, shared.records, on_failure=requests)   # a log that cannot be written stops the job
+        runlog.capture(shared.frames, channel)
         stack.callback(lambda: runlog.close(summary))
+        start = machine.home if machine.home is not None else plan.rho[0]
         if interface == "virtual" and simulated is None:
             drives = SimulatedDrives(interface, channel, [d.node_id for d in machine.drives],
-                                     positions=home_counts_of(machine, machine.home if machine.home is not None
-                                                              else plan.rho[0]), eds=[d.eds for d in machine.drives])
+                                     positions=home_counts_of(machine, start), eds=[d.eds for d in machine.drives])
             drives.start()
             stack.callback(drives.stop)
-        bus = runlog.start_capture(open_bus(arguments), channel)     # bus.log from this connection
-        stack.callback(bus.shutdown)
-        group = DriveGroup(bus, [d.node_id for d in machine.drives], cycle_time=machine.motion.cycle_time,
-                           heartbeat_period=machine.bus.heartbeat_period,
-                           following_error_windows=[int(round(d.following_error * d.counts_per_meter))
-                                                    for d in machine.drives],
-                           eds=[d.eds for d in machine.drives], nmt_reset=machine.bus.nmt_reset,
-                           controller_node_id=machine.bus.controller_node_id,
-                           controller_heartbeat_period=machine.bus.controller_heartbeat_period)
-        frames = group.frames_per_cycle()                   # the figure `check` gave, from the drives' EDS
-        summary["bus_load"] = bus_load_fact(machine, frames)
-        try:
-            bus_load(job, frames)
-        except BusLoadError as exc:
-            raise RunRefused(str(exc)) from None
-        stack.enter_context(group)
-        try:
-            counts = group.configure()                            # 2: nothing enabled yet
-        except DriveError as exc:
-            summary.update(outcome=Outcome.FAULT.value, reason=str(exc))
-            raise RunFailed(str(exc)) from None
+        elif interface != "virtual" and machine.bus.simulated_drives:
+            stack.enter_context(SimulatedDrivesProcess(interface, channel, [d.node_id for d in machine.drives],
+                                                       positions=home_counts_of(machine, start),
+                                                       eds=[str(d.eds) for d in machine.drives]))
+        spec = ServoSpec(machine, arguments, _axis_checks(machine), *shared.names, realtime=realtime)
+        servo = (ServoProcess if interface in CROSS_PROCESS and simulated is None else ServoThread)(spec)
+        stack.callback(_finish, servo, machine, arguments, summary)
+        kind, *said = _receive(servo)
+        if kind == "unreachable":
+            raise can.CanInitializationError(said[0])
+        if kind == "frames":
+            summary["bus_load"] = bus_load_fact(machine, said[0])    # the figure `check` gave, from the drives' EDS
+            try:
+                bus_load(job, said[0])
+            except BusLoadError as exc:
+                servo.conn.send(("refuse",))
+                raise RunRefused(str(exc)) from None
+            kind, *said = _receive(servo)
+        if kind != "configured":                                    # 2: nothing enabled yet
+            _failed(summary, kind, said)
+        counts = said[0]
         pose = decode(machine, counts[None])[0]
         summary["start_pose"] = pose
         report = check_job(job, pose, plan)                       # 3: from where the drives are
@@ -135,44 +155,183 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
             problems = report.problems or [f"first targets {report.validation.targets[0].tolist()} differ from "
                                            f"the drives' positions {counts.tolist()}"]
             summary.update(reason=f"refused from the drives' positions: {'; '.join(problems)}")
-            group.bring_down()
+            servo.conn.send(("refuse",))
             raise RunRefused(f"from the drives' positions: {'; '.join(problems)}")
         stream, targets = report.stream, report.validation.targets
         runlog.write_setpoints(stream.t, stream.position, targets)
         summary["tool_events"] = _tool_events(stream)             # logged only: no outputs are wired yet
         runlog.start()                                            # feedback flushed as it comes
-        loop = ServoLoop(group, _held(targets),
-                         machine.motion.cycle_time, _axis_checks(machine), records, stop,
-                         lambda row: stop_targets(machine, stream, row))
-        stack.enter_context(_signals(stop))
-        try:
-            group.enable(counts)                                  # 4
-        except DriveError as exc:
-            summary.update(outcome=Outcome.FAULT.value, reason=str(exc))
-            raise RunFailed(str(exc)) from None
-        try:
-            with _realtime(realtime), _reporting(progress, records, len(targets) + HOLD_CYCLES, machine):
-                result = loop.run()                               # a fault inside is its result
-        except BaseException as exc:                              # around it: stop all the same
-            reason = f"{type(exc).__name__} around the servo loop: {exc}"
-            log.exception("%s", reason)
-            summary.update(outcome=Outcome.FAULT.value, reason=reason, cycles=records.done)
-            _stop_all(group)
-            raise RunFailed(reason) from exc
-        try:
-            group.bring_down()                                    # 5
-        except DriveError as exc:
-            log.error("bring-down: %s", exc)
+        producer = stack.enter_context(Producer(shared.setpoints, stream, held(targets)))
+        servo.conn.send(("go", producer.total))                   # 4: the servo enables and streams
+        with _signals(requests), _reporting(progress, shared.records, producer.total, machine):
+            kind, *said = _receive(servo, requests)
+        if kind != "result":
+            _failed(summary, kind, said)
+        result, faults, retries, _ = said
         if runlog.failure is not None:                            # stopped by the log's failure: a fault
             result = dataclasses.replace(result, outcome=Outcome.FAULT)
         summary.update(outcome=result.outcome.value, reason=result.reason, cycles=result.cycles,
                        stop_cycle=result.stop_cycle, path_start_cycle=stream.path_start,
                        stream_cycles=len(stream.position), time_scale=stream.time_scale,
                        worst_following_error_m=result.worst_following_error, timing=result.timing,
-                       faults=[str(f) for f in group.faults.log], send_retries=group.send_retries)
+                       faults=faults, send_retries=retries)
     if result.outcome is Outcome.FAULT:
         raise RunFailed(result.reason)
-    return RunResult(result, stream, log_dir, stop.signal)
+    return RunResult(result, stream, log_dir, requests.signal)
+
+
+def _failed(summary: dict, kind: str, said: list) -> None:
+    """The servo side failed (its reason) or died: the run is a fault."""
+    reason = said[0] if kind == "failed" else "the servo process died"
+    summary.update(outcome=Outcome.FAULT.value, reason=reason)
+    raise RunFailed(reason)
+
+
+def _receive(servo, requests: _Requests | None = None) -> tuple:
+    """The servo side's next message; its log records are logged here meanwhile, and requests forwarded."""
+    while True:
+        if servo.conn.poll(RECEIVE_POLL):
+            try:
+                message = servo.conn.recv()
+            except (EOFError, OSError):
+                return ("died",)
+            if message[0] == "log":
+                record = logging.makeLogRecord(message[1])
+                logging.getLogger(record.name).handle(record)
+                continue
+            return message
+        if requests is not None:
+            requests.forward()
+        if not servo.alive() and not servo.conn.poll(0):
+            return ("died",)
+
+
+def _finish(servo, machine: Machine, arguments: dict, summary: dict) -> None:
+    """After the run, or whatever ended it: the servo side is done, or told to be, or its drives rescued."""
+    if servo.alive():
+        try:
+            servo.conn.send(("refuse",))          # it may be waiting for the verdict
+        except OSError:
+            pass
+        servo.join(FINISH_TIMEOUT)
+    if servo.alive() or servo.exitcode not in (None, 0):
+        reason = (f"the servo process ended with exit code {servo.exitcode}" if not servo.alive()
+                  else "the servo side did not end")
+        log.error("%s: bringing the drives down over a new connection", reason)
+        summary.update(outcome=Outcome.FAULT.value, reason=summary.get("reason") if
+                       summary.get("outcome") == Outcome.FAULT.value else reason)
+        servo.kill()
+        _rescue(machine, arguments)
+
+
+def _rescue(machine: Machine, arguments: dict) -> None:
+    """Quick stop and disable every drive over a new connection (the servo side's died with it)."""
+    try:
+        bus = open_bus(arguments)
+    except can.CanError as exc:
+        log.error("cannot reach the drives to stop them: %s", exc)
+        return
+    try:
+        with drive_group(machine, bus) as group:
+            stop_all(group)
+    finally:
+        bus.shutdown()
+
+
+class Producer:
+    """Fills the setpoint ring ahead of the servo loop from the validated stream, in a thread of its own.
+
+    Rows are (targets, position, velocity, acceleration) of each cycle; the ring is
+    filled before the loop starts, then kept full as the loop consumes it.
+    """
+
+    def __init__(self, ring: Ring, stream: sp.Setpoints, targets: np.ndarray):
+        self.ring = ring
+        self.targets = targets
+        self.stream = stream
+        self.total = len(targets)
+        self.written = 0
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._fill_forever, name="producer", daemon=True)
+
+    def __enter__(self) -> Producer:
+        self.fill()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
+        self._thread.join()
+
+    def fill(self) -> None:
+        """Write as many rows as the ring has room for."""
+        room = min(self.ring.room(), self.total - self.written)
+        if room <= 0:
+            return
+        rows = np.zeros(room, self.ring.dtype)
+        k = np.arange(self.written, self.written + room)
+        last = len(self.stream.position) - 1
+        state = np.minimum(k, last)                   # the final hold is the stream's last row, at rest
+        rows["targets"] = self.targets[k]
+        rows["position"] = self.stream.position[state]
+        rows["velocity"] = np.where((k > last)[:, None], 0.0, self.stream.velocity[state])
+        rows["acceleration"] = np.where((k > last)[:, None], 0.0, self.stream.acceleration[state])
+        self.ring.write(rows)
+        self.written += room
+
+    def _fill_forever(self) -> None:
+        while self.written < self.total and not self._done.wait(PRODUCER_PERIOD):
+            self.fill()
+
+
+class _Shared:
+    """The run's shared memory, created before the servo side starts and freed after it ended."""
+
+    def __init__(self, records: int, setpoints: int):
+        self.records = CycleRecords(records)
+        self.frames = Ring(FRAME, CAPTURE_FRAMES)
+        self.setpoints = Ring(SETPOINT, setpoints)
+        self.commands = CommandSlot(Slot(COMMAND))
+
+    @property
+    def names(self) -> tuple:
+        return ((self.records.name, self.records.capacity), (self.frames.name, self.frames.capacity),
+                (self.setpoints.name, self.setpoints.capacity), self.commands.slot.name)
+
+    def __enter__(self) -> _Shared:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for block in (self.frames, self.setpoints, self.commands.slot):
+            block.close()
+        self.records.close()
+
+
+class _Requests:
+    """Stops asked for by signals and by the run log, written into the command slot by the main thread.
+
+    A signal handler or the run log's thread only appends to a list; the slot has one
+    writer, the main thread, in `forward`. The first request is a controlled stop; a
+    second signal during it is an abort, as on a fault.
+    """
+
+    def __init__(self, commands: CommandSlot):
+        self.commands = commands
+        self.first: str | None = None
+        self.signal: int | None = None
+        self._pending: list[tuple[str, int | None]] = []
+
+    def __call__(self, reason: str, signum: int | None = None) -> None:
+        self._pending.append((reason, signum))
+
+    def forward(self) -> None:
+        while self._pending:
+            reason, signum = self._pending.pop(0)
+            if self.first is None:
+                self.first, self.signal = reason, signum
+                self.commands.send(Command.STOP, reason, signum)
+            elif signum is not None:
+                self.commands.send(Command.ABORT, f"{reason} again during the controlled stop ({self.first})")
 
 
 def _tool_events(stream: sp.Setpoints) -> list[dict]:
@@ -192,63 +351,15 @@ def bus_arguments(machine: Machine, interface: str, channel: str | int) -> dict:
     return {"interface": interface, "channel": channel, "bitrate": machine.bus.bitrate, **options}
 
 
-def open_bus(arguments: dict) -> can.BusABC:
-    """`can.Bus(**arguments)`; an argument the interface refuses is a `can.CanInitializationError`."""
-    try:
-        return can.Bus(**arguments)
-    except (TypeError, ValueError) as exc:
-        raise can.CanInitializationError(f"{exc}") from None
-
-
-def stop_targets(machine: Machine, stream: sp.Setpoints, row: int) -> np.ndarray:
-    """The controlled stop from the state of stream row `row` (clamped to the stream), then a hold: counts."""
-    last = min(max(row, 0), len(stream.position) - 1)
-    ramp = controlled_stop(machine, stream.position[last], stream.velocity[last], stream.acceleration[last])
-    log.info("controlled stop from stream row %d: %d cycles of ramp", last, len(ramp))
-    return _held(encode(machine, ramp))
-
-
-def _held(counts: np.ndarray) -> np.ndarray:
-    """Targets followed by their last row `HOLD_CYCLES` more times: the drives settle before they are disabled."""
-    return np.concatenate([counts, np.repeat(counts[-1:], HOLD_CYCLES, axis=0)])
-
-
 def _axis_checks(machine: Machine) -> AxisChecks:
     return AxisChecks(tuple(j.name for j in machine.joints), np.array([d.counts_per_meter for d in machine.drives]),
                       np.array([d.following_error for d in machine.drives]), machine.bus.feedback_timeout_cycles,
                       np.array([d.fatal_status_mask for d in machine.drives], np.uint16))
 
 
-def _stop_all(group: DriveGroup) -> None:
-    """Quick stop, then disable, every drive that still answers; whatever fails is logged."""
-    for step in (group.quick_stop, group.bring_down):
-        try:
-            step()
-        except Exception as exc:
-            log.error("%s: %s", step.__name__, exc)
-
-
-def _capacity(job: Job, plan) -> int:
-    """Log rows for the longest the run can take: the path, an approach and a stop."""
-    cycle = job.machine.motion.cycle_time
-    return int((plan.t[-1] * sp.MAX_TIME_SCALE + 60.0) / cycle)
-
-
-@contextmanager
-def _realtime(wanted: bool):
-    """SCHED_FIFO and locked memory if `wanted`, the GIL handed over quickly, no collector pauses."""
-    status = realtime_setup() if wanted else None
-    interval = sys.getswitchinterval()
-    sys.setswitchinterval(0.0002)       # bus threads get the GIL back within 0.2 ms
-    gc.collect()
-    gc.disable()                        # no collector pause in the middle of the job
-    try:
-        yield
-    finally:
-        gc.enable()
-        sys.setswitchinterval(interval)
-        if status is not None:
-            realtime_restore(status)
+def _capacity(cycle: float) -> int:
+    """Rows of the state ring: the run log's writer may fall this far behind before the job stops."""
+    return int(STATE_RING_SECONDS / cycle)
 
 
 @contextmanager
@@ -277,7 +388,7 @@ def _reporting(progress: Progress | None, records: CycleRecords, total: int, mac
 class _signals:
     """SIGINT and SIGTERM ask the loop for a controlled stop instead of raising."""
 
-    def __init__(self, stop: StopRequest):
+    def __init__(self, stop: _Requests):
         self.stop = stop
         self.previous = {}
 

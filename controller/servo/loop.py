@@ -9,14 +9,17 @@ following error against the target it was following. It publishes one
 record per cycle (`CycleRecords`) and nothing else: no planning, no printing, no file.
 The per-cycle path only indexes arrays prepared before the job.
 
-What the loop is given, and by whom: the targets in counts, validated whole by the
-stream stage; the drives, as an object with `load`, `send_cycle`, `reset_feedback`,
-`read_feedback`, `poll_faults`, `quick_stop` and `node_ids` (`orthoglide.drivers.drive.DriveGroup`);
-the place to publish its records; a `StopRequest` it polls; and `stop_targets(row)`,
-which gives the controlled stop's targets (counts) from the state of a row.
+What the loop is given, and by whom: the setpoint feed (`feed.SetpointFeed`), whose
+rows the producer validated whole and keeps ahead of it; the drives, as an object with
+`cyclic`, `send_targets`, `receive`, `reset_feedback`, `read_feedback`, `poll_faults`,
+`quick_stop` and `node_ids` (`orthoglide.drivers.drive.DriveGroup`); the place to
+publish its records; a `StopRequest`, and the command slot it polls each cycle; and
+`stop_from(row)`, which gives the controlled stop's targets (counts) from the state in
+a setpoint row.
 
-Stopping: a stop request (Ctrl-C, SIGTERM) replaces the rest of the stream by the
-stop's targets from the row last sent; a second signal during it is a fault. A fault
+Stopping: a stop request (Ctrl-C, SIGTERM, the run log failing) replaces the rest of the
+stream by the stop's targets from the row last sent; a second signal during it is a
+fault. A row the producer has not delivered when its cycle comes is a fault too. A fault
 stops at once: no more frames, every drive quick-stopped by SDO; the caller disables
 them. Anything raised inside the loop (the bus refusing a frame for longer than
 `DriveGroup.send_cycle` retries, a bug) is a fault too, named in the result.
@@ -35,6 +38,8 @@ import numpy as np
 
 from orthoglide.drivers import cia402
 from orthoglide.servo.clock import CycleClock, CycleStats
+from orthoglide.servo.commands import Command, CommandSlot
+from orthoglide.servo.feed import SetpointFeed
 from orthoglide.servo.state import ACTUAL, FOLLOWING_ERROR, GRID, LATENESS, SENT, STATUS, CycleRecords
 
 log = logging.getLogger(__name__)
@@ -112,10 +117,11 @@ def status_problem(statusword: int, fatal_mask: int = 0) -> str | None:
 class ServoLoop:
     """Streams one job; `run` returns a `LoopResult`. The caller disables the drives."""
 
-    def __init__(self, drives, targets: np.ndarray, cycle_time: float, checks: AxisChecks,
-                 records: CycleRecords, stop: StopRequest, stop_targets: Callable[[int], np.ndarray]):
-        self.drives, self.targets, self.cycle_time, self.checks = drives, targets, cycle_time, checks
-        self.records, self.stop, self.stop_targets = records, stop, stop_targets
+    def __init__(self, drives, feed: SetpointFeed, cycle_time: float, checks: AxisChecks,
+                 records: CycleRecords, stop: StopRequest, stop_from: Callable[[np.ndarray], np.ndarray],
+                 commands: CommandSlot | None = None):
+        self.drives, self.feed, self.cycle_time, self.checks = drives, feed, cycle_time, checks
+        self.records, self.stop, self.stop_from, self.commands = records, stop, stop_from, commands
         self._worst = np.zeros(len(drives.node_ids))     # (axes,) m, so far
         self._clock: CycleClock | None = None
 
@@ -123,7 +129,8 @@ class ServoLoop:
         """Stream the job; whatever is raised inside is a fault, after which every drive is quick-stopped."""
         drives = self.drives
         try:
-            outcome, reason, stop_cycle, worst = self._run()
+            with drives.cyclic():
+                outcome, reason, stop_cycle, worst = self._run()
         except BaseException as exc:        # the bus, a bug, a KeyboardInterrupt: stop every drive
             if isinstance(exc, can.CanError):
                 reason = f"the CAN bus refused a frame: {exc}"
@@ -152,13 +159,14 @@ class ServoLoop:
         running_mask = fatal | RUNNING_MASK
         masked = np.zeros(axes_count, np.uint16)
         wrong = np.zeros(axes_count, bool)
-        rows = self.records.rows
-        capacity = len(rows)
-        targets = self.targets
-        drives.load(targets)
-        total = len(targets)
+        records = self.records
+        rows, capacity = records.rows, records.capacity
+        feed = self.feed
+        total = feed.total
+        stopping = None          # the controlled stop's targets, once asked for
         clock = self._clock = CycleClock(self.cycle_time, capacity=capacity)
-        sent = np.zeros((capacity, axes_count), np.int64)   # what went out, by release
+        history = 1 << max(8, (4 * checks.feedback_timeout).bit_length())   # releases kept for the following error
+        sent = np.zeros((history, axes_count), np.int64)   # what went out, by release
         flat_sent = sent.ravel()
         followed = np.zeros(axes_count, np.int64)
         expected = np.zeros(axes_count, np.int64)
@@ -166,6 +174,7 @@ class ServoLoop:
         worst = self._worst = np.zeros(axes_count)
         axes = np.arange(axes_count)
         limits, counts_per_meter, timeout = checks.following_error, checks.counts_per_meter, checks.feedback_timeout
+        commands = self.commands
         base = 0                 # release of row 0 of the active targets
         k = -1                   # row of the active targets sent last
         outcome, reason, stop_cycle = Outcome.COMPLETED, "the job ran to its end", None
@@ -178,22 +187,39 @@ class ServoLoop:
             # on the bus is one the validation checked (a stall delays the job, it never
             # makes a target jump). The grid itself never drifts; stalls count as missed.
             i = clock.cycles - 1
-            if i >= capacity:
-                return Outcome.FAULT, "the run outlasted its log capacity", i, worst
+            if i - records.taken >= capacity:
+                return Outcome.FAULT, (f"the run log fell {capacity} cycles behind" if records.taken
+                                       else "the run outlasted its log capacity"), i, worst
+            if commands is not None:
+                command = commands.poll()
+                if command is not None:
+                    code, words, signum = command
+                    if code is Command.ABORT:
+                        return Outcome.FAULT, words, i, worst
+                    if code is Command.STOP:
+                        self.stop(words, signum)
             if self.stop.abort is not None:
                 return Outcome.FAULT, self.stop.abort, i, worst
             if self.stop.reason is not None and stop_cycle is None:
                 stop_cycle = i
-                targets = self.stop_targets(k if base == 0 else len(self.targets) - 1)
-                drives.load(targets)
-                total, base = len(targets), i
+                stopping = self.stop_from(feed.row(max(k, 0)))     # the row sent last is kept
+                total, base = len(stopping), i
                 outcome, reason = Outcome.STOPPED, self.stop.reason
             k = i - base
             if k >= total:
                 break
-            drives.send_cycle(k)
-            sent[i] = targets[k]
+            if stopping is None:
+                if not feed.has(k):
+                    return Outcome.FAULT, f"the setpoint producer fell behind: row {k} was not there in time", i, worst
+                target = feed.row(k)["targets"]
+            else:
+                target = stopping[k]
+            drives.send_targets(target)
+            sent[i & (history - 1)] = target
+            if stopping is None and k:
+                feed.consumed(k - 1)                # row k stays: a stop starts from it
             # -- what the drives said about the cycles before ------------------------------
+            drives.receive()
             drives.read_feedback(received, status, actual)
             fault = drives.poll_faults(time.monotonic())       # EMCY, heartbeat lost or NMT state
             if fault is None:
@@ -211,6 +237,7 @@ class ServoLoop:
                         # a TPDO of cycle r reports the position sampled at SYNC r: the drive was
                         # then following the target of cycle r - 1
                         np.subtract(received, 1, out=followed)
+                        np.bitwise_and(followed, history - 1, out=followed)
                         followed *= axes_count
                         followed += axes
                         np.take(flat_sent, followed, out=expected)
@@ -222,14 +249,14 @@ class ServoLoop:
                             axis = int(np.argmax(error / limits))
                             fault = (f"drive {drives.node_ids[axis]} ({checks.names[axis]}): following error "
                                      f"{error[axis] * 1e3:.3f} mm exceeds {limits[axis] * 1e3:g} mm")
-            row = rows[i]
+            row = rows[i % capacity]
             row[GRID] = grid
             row[LATENESS] = clock.last_lateness_ns / 1000.0
-            row[SENT] = sent[i]
+            row[SENT] = target
             row[STATUS] = status
             row[ACTUAL] = actual
             row[FOLLOWING_ERROR] = error
-            self.records.done = i + 1
+            records.done = i + 1
             if fault is not None:
                 return Outcome.FAULT, fault, i, worst
         return outcome, reason, stop_cycle, worst

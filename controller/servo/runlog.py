@@ -29,10 +29,11 @@ from typing import Callable
 import can
 import numpy as np
 
+from orthoglide.servo.shared import Ring
 from orthoglide.servo.state import COLUMNS, CycleRecords
 
 FLUSH_PERIOD = 0.2            # s between writes of the writer thread
-CAPTURE_FRAMES = 1 << 16      # frames the capture holds before the writer must have taken them
+CAPTURE_FRAMES = 1 << 15      # frames the capture holds before the writer must have read them (4.7 s at 1 ms)
 
 
 RUN_LOG_FILES = ("bus.log", "setpoints.csv", "feedback.csv", "events.log", "summary.json")
@@ -65,31 +66,28 @@ class RunLogError(OSError):
     """A file of the run log could not be written: the run must not go on unrecorded."""
 
 
+FRAME = np.dtype([("time", "<f8"), ("id", "<u4"), ("flags", "u1"), ("dlc", "u1"), ("data", "u1", 8)])
+_RECEIVED = 8                   # flags: bit 0 extended id, 1 remote, 2 error, 3 received
+
+
 class CapturedBus(can.BusABC):
     """The controller's bus connection, recording every frame it sends and receives for bus.log.
 
     The capture cannot open a connection of its own (PCAN-Basic allows one per channel,
     and python-can does not echo a connection's own frames to it): this wraps the one
     connection the controller has. A frame is recorded once the bus took it (`send`) or
-    handed it over (`recv`, on the notifier's thread), in that order, into a ring
-    preallocated for `capacity` frames: nothing is kept per frame, so the cyclic sends
-    stay free of allocation. The run log's writer thread takes the frames out (`take`);
-    one it was too slow to take before the ring came round is a failure of the run log.
-    The controller's heartbeat (`send_periodic`) is sent by python-can's thread through
-    `send`, so it is recorded too.
+    handed it over (`recv`), in that order, into `frames`, a shared-memory ring of
+    `FRAME` records: nothing is kept per frame, so the cyclic sends stay free of
+    allocation, and the run log's writer in the main process reads the ring
+    (`FrameReader`); frames it was too slow to read before the ring came round are a
+    failure of the run log. Sends and receives of bring-up come from two threads (the
+    caller's, canopen's notifier): a lock keeps the ring's one-writer rule.
     """
 
-    def __init__(self, bus: can.BusABC, capacity: int = CAPTURE_FRAMES):
+    def __init__(self, bus: can.BusABC, frames: Ring):
         self.bus = bus
         self.channel_info = bus.channel_info
-        self._time = np.zeros(capacity)
-        self._id = np.zeros(capacity, np.uint32)
-        self._flags = np.zeros(capacity, np.uint8)      # bit 0 extended id, 1 remote, 2 error, 3 received
-        self._dlc = np.zeros(capacity, np.uint8)
-        self._data = bytearray(8 * capacity)
-        self._view = memoryview(self._data)
-        self._recorded = 0          # frames recorded since the start
-        self._taken = 0             # frames the writer took
+        self._frames = frames
         self._lock = threading.Lock()
         super().__init__(channel=bus.channel_info)
 
@@ -101,37 +99,19 @@ class CapturedBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self.bus.recv(timeout)
         if msg is not None:
-            self._record(msg, time.time(), 8)
+            self._record(msg, time.time(), _RECEIVED)
         return msg, True
 
     def _record(self, msg: can.Message, stamp: float, received: int) -> None:
+        n = min(len(msg.data), 8)               # CAN FD: the first 8 bytes (the controller sends none)
         with self._lock:
-            i = self._recorded % len(self._time)
-            n = len(msg.data)
-            if n > 8:                           # CAN FD: the first 8 bytes (the controller sends none)
-                n, msg = 8, can.Message(arbitration_id=msg.arbitration_id, data=msg.data[:8])
-            self._time[i] = stamp
-            self._id[i] = msg.arbitration_id
-            self._flags[i] = received | msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
-            self._dlc[i] = n                   # the data's length: a reused message may carry a stale dlc
-            self._view[8 * i:8 * i + n] = msg.data
-            self._recorded += 1
-
-    def take(self) -> tuple[list[can.Message], int]:
-        """The frames recorded since the last call, as messages, and how many were lost."""
-        with self._lock:
-            recorded, capacity = self._recorded, len(self._time)
-            lost = max(0, recorded - self._taken - capacity)
-            first = self._taken + lost
-            rows = [k % capacity for k in range(first, recorded)]
-            taken = (self._time[rows], self._id[rows], self._flags[rows], self._dlc[rows],
-                     [bytes(self._view[8 * i:8 * i + min(int(self._dlc[i]), 8)]) for i in rows])
-            self._taken = recorded
-        messages = [can.Message(timestamp=float(t), arbitration_id=int(cob), is_extended_id=bool(f & 1),
-                                is_remote_frame=bool(f & 2), is_error_frame=bool(f & 4), is_rx=bool(f & 8),
-                                dlc=int(dlc), data=data, check=False)
-                    for t, cob, f, dlc, data in zip(*taken)]
-        return messages, lost
+            record = self._frames.write_one()
+            record["time"] = stamp
+            record["id"] = msg.arbitration_id
+            record["flags"] = received | msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
+            record["dlc"] = n                   # the data's length: a reused message may carry a stale dlc
+            record["data"][:n] = np.frombuffer(msg.data, np.uint8, n)
+            self._frames.publish_one()
 
     def shutdown(self) -> None:
         super().shutdown()              # stops the periodic tasks (the heartbeat) first
@@ -140,6 +120,31 @@ class CapturedBus(can.BusABC):
     @property
     def state(self) -> can.BusState:
         return self.bus.state
+
+
+class FrameReader:
+    """The run log's side of the frame ring: the frames recorded since the last call, as messages."""
+
+    def __init__(self, frames: Ring, batch: int = 4096):
+        self._frames = frames
+        self._position = 0
+        self._out = np.zeros(batch, FRAME)
+
+    def take(self) -> tuple[list[can.Message], int]:
+        """The frames recorded since the last call, and how many were lost (overwritten unread)."""
+        messages, lost = [], 0
+        while True:
+            count, missed = self._frames.read(self._position, self._out)
+            lost += missed
+            self._position += missed + count
+            taken = self._out[:count]
+            messages += [can.Message(timestamp=float(t), arbitration_id=int(cob), is_extended_id=bool(f & 1),
+                                     is_remote_frame=bool(f & 2), is_error_frame=bool(f & 4), is_rx=bool(f & 8),
+                                     dlc=int(dlc), data=bytes(data[:dlc]), check=False)
+                         for t, cob, f, dlc, data in zip(taken["time"], taken["id"], taken["flags"],
+                                                          taken["dlc"], taken["data"])]
+            if count < len(self._out) and not missed:
+                return messages, lost
 
 
 class BusCapture(can.CanutilsLogWriter):
@@ -203,14 +208,11 @@ class RunLog:
         logging.getLogger().addHandler(self._events)
         if logging.getLogger().level > logging.INFO:
             logging.getLogger().setLevel(logging.INFO)
-        self._capture: tuple[CapturedBus, BusCapture] | None = None
+        self._capture: tuple[FrameReader, BusCapture] | None = None
 
-    def start_capture(self, bus: can.BusABC, channel: str | int) -> CapturedBus:
-        """The controller's connection `bus` (to `channel`), wrapped so that bus.log gets every
-        frame it sends and receives: the caller uses what this returns instead of `bus`."""
-        captured = CapturedBus(bus)
-        self._capture = (captured, BusCapture(self.directory / "bus.log", str(channel), self._fail))
-        return captured
+    def capture(self, frames: Ring, channel: str | int) -> None:
+        """bus.log (of `channel`) from the frame ring that the controller's `CapturedBus` fills."""
+        self._capture = (FrameReader(frames), BusCapture(self.directory / "bus.log", str(channel), self._fail))
 
     def write_setpoints(self, t: np.ndarray, position: np.ndarray, counts: np.ndarray) -> None:
         """setpoints.csv, before the run starts; `RunLogError` (the run must not start) if it cannot be."""
@@ -228,8 +230,8 @@ class RunLog:
 
     def _drain_capture(self) -> None:
         if self._capture is not None:
-            bus, writer = self._capture
-            messages, lost = bus.take()
+            reader, writer = self._capture
+            messages, lost = reader.take()
             if lost:
                 self._fail(f"bus.log: {lost} frames lost, the writer fell {CAPTURE_FRAMES} frames behind")
             writer.write_batch(messages)
@@ -238,11 +240,11 @@ class RunLog:
         self._drain_capture()
         done = self.records.done
         if done > self._written:
-            rows = self.records.rows[self._written:done]
+            rows = self.records.read(self._written, done)
             np.savetxt(self._feedback, rows, delimiter=",",
                        fmt=["%.0f", "%.1f"] + ["%.0f"] * 9 + ["%.9f"] * 3)
             self._feedback.flush()
-            self._written = done
+            self._written = self.records.taken = done
 
     def _drain_forever(self) -> None:
         try:

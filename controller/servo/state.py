@@ -7,6 +7,8 @@ waits for them and they never see half a row.
 
 from __future__ import annotations
 
+from multiprocessing import shared_memory
+
 import numpy as np
 
 COLUMNS = ("grid_cycle", "lateness_us", "sent1", "sent2", "sent3", "status1", "status2", "status3",
@@ -15,15 +17,67 @@ GRID, LATENESS, SENT, STATUS, ACTUAL, FOLLOWING_ERROR = 0, 1, slice(2, 5), slice
 
 
 class CycleRecords:
-    """Rows [0, done) are complete; the capacity bounds the run (the loop stops before overflowing it)."""
+    """The loop's records in a ring: release i in row i % capacity; [0, done) are complete.
 
-    def __init__(self, capacity: int):
-        self.rows = np.zeros((capacity, len(COLUMNS)))
-        self.done = 0
+    The rows live in a shared-memory block (created here, attached by name in the servo
+    process), so that the loop in its own process publishes them to the run log's writer
+    and the progress line without a copy or a lock. Two words lead the block: `done`
+    (stored by the loop after the row) and `taken` (stored by the run log's writer after
+    it wrote rows out). The loop never runs `capacity` rows ahead of `taken`: a writer
+    that falls that far behind is a failure of the run log, and stops the job.
+    """
+
+    def __init__(self, capacity: int, name: str | None = None):
+        create = name is None
+        size = 16 + 8 * capacity * len(COLUMNS)
+        self.memory = shared_memory.SharedMemory(name=name, create=create, size=size if create else 0)
+        self._owner = create
+        self._counters = np.ndarray((2,), np.uint64, self.memory.buf, 0)
+        self.rows = np.ndarray((capacity, len(COLUMNS)), np.float64, self.memory.buf, 16)
+        if create:
+            self._counters[:] = 0
+
+    @property
+    def name(self) -> str:
+        return self.memory.name
 
     @property
     def capacity(self) -> int:
         return len(self.rows)
+
+    @property
+    def done(self) -> int:
+        return int(self._counters[0])
+
+    @done.setter
+    def done(self, value: int) -> None:
+        self._counters[0] = value
+
+    @property
+    def taken(self) -> int:
+        """Rows the run log has written out (0 when nobody writes them out: the ring must hold the run)."""
+        return int(self._counters[1])
+
+    @taken.setter
+    def taken(self, value: int) -> None:
+        self._counters[1] = value
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        """A copy of rows [start, stop), which must be within the last `capacity` done."""
+        count, capacity = stop - start, self.capacity
+        if count <= 0:
+            return self.rows[:0].copy()
+        first = start % capacity
+        if first + count <= capacity:
+            return self.rows[first:first + count].copy()
+        return np.concatenate([self.rows[first:], self.rows[:count - (capacity - first)]])
+
+    def close(self) -> None:
+        """Detach (the creator also frees the block); no view of the rows may be used after."""
+        self.rows = self._counters = None
+        self.memory.close()
+        if self._owner:
+            self.memory.unlink()
 
 
 class Watch:
@@ -40,7 +94,7 @@ class Watch:
     def update(self) -> "Watch":
         done = self.records.done
         if done > self.cycles:
-            rows = self.records.rows[self.cycles:done]
+            rows = self.records.read(max(self.cycles, done - self.records.capacity), done)
             self.late += int(np.count_nonzero(rows[:, LATENESS] > self.late_threshold_us))
             self.missed = int(rows[-1, GRID]) - (done - 1)       # grid cycles skipped so far
             np.maximum(self.worst, rows[:, FOLLOWING_ERROR].max(axis=0), out=self.worst)

@@ -16,6 +16,13 @@ from orthoglide.stream.setpoints import Follower
 
 log = logging.getLogger(__name__)
 
+HOLD_CYCLES = 20              # cycles the final position is held before the drives are disabled
+
+
+def held(counts: np.ndarray) -> np.ndarray:
+    """Targets followed by their last row `HOLD_CYCLES` more times: the drives settle before they are disabled."""
+    return np.concatenate([counts, np.repeat(counts[-1:], HOLD_CYCLES, axis=0)])
+
 
 def controlled_stop(machine: Machine, position, velocity, acceleration) -> np.ndarray:
     """Positions at every cycle of a synchronised stop to zero velocity and acceleration.

@@ -1,0 +1,289 @@
+"""The servo side of a run: the one connection to the bus, from bring-up to bring-down.
+
+`serve` opens the bus, configures the drives, reports their positions, and waits for
+the main process's verdict on the job from those positions; on "go" it enables them,
+runs the `ServoLoop` on the setpoint ring, and brings them down, whatever happened. It
+runs in a process of its own (`ServoProcess`: spawned, so it carries none of the
+planner's memory; pinned to the last core; SCHED_FIFO and locked memory), where in the
+cyclic phase no other Python thread shares its interpreter. With python-can's
+`virtual` bus, whose frames do not leave a process, it runs in a thread of the main
+process instead (`ServoThread`), with the same code and the same shared memory.
+
+Between the two sides: a pipe for the few messages of the run's phases (and, from a
+process, its log records), and the shared memory of `state`, `feed`, `commands` and the
+frame ring of `runlog.CapturedBus`, which the loop reads and writes without waiting.
+Whatever the servo side meets, it leaves every drive it reached quick-stopped or
+disabled; if it dies, the main process brings the drives down over a new connection.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import logging
+import multiprocessing
+import os
+import signal
+import sys
+import threading
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from orthoglide.config.machine import Machine
+from orthoglide.drivers.drive import DriveError, DriveGroup
+from orthoglide.servo.clock import realtime_restore, realtime_setup
+from orthoglide.servo.commands import COMMAND, CommandSlot
+from orthoglide.servo.feed import SETPOINT, SetpointFeed
+from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome, ServoLoop, StopRequest
+from orthoglide.servo.runlog import FRAME, CapturedBus
+from orthoglide.servo.shared import Ring, Slot
+from orthoglide.servo.state import CycleRecords
+from orthoglide.stream.stop import controlled_stop, held
+from orthoglide.stream.validate import encode
+
+log = logging.getLogger(__name__)
+
+_PR_SET_PDEATHSIG = 1
+SWITCH_INTERVAL = 0.0002      # s: a thread holding the GIL hands it to the loop within 0.2 ms
+
+
+@dataclass(frozen=True)
+class ServoSpec:
+    """Everything the servo side needs, by value or by shared-memory name (picklable)."""
+
+    machine: Machine
+    bus: dict                       # can.Bus(**bus)
+    checks: AxisChecks
+    records: tuple[str, int]        # name, capacity
+    frames: tuple[str, int]
+    setpoints: tuple[str, int]
+    commands: str
+    realtime: bool
+
+
+def drive_group(machine: Machine, bus: can.BusABC) -> DriveGroup:
+    """The machine's drives on `bus`, as the machine file configures them."""
+    return DriveGroup(bus, [d.node_id for d in machine.drives], cycle_time=machine.motion.cycle_time,
+                      heartbeat_period=machine.bus.heartbeat_period,
+                      following_error_windows=[int(round(d.following_error * d.counts_per_meter))
+                                               for d in machine.drives],
+                      eds=[d.eds for d in machine.drives], nmt_reset=machine.bus.nmt_reset,
+                      controller_node_id=machine.bus.controller_node_id,
+                      controller_heartbeat_period=machine.bus.controller_heartbeat_period)
+
+
+def open_bus(arguments: dict) -> can.BusABC:
+    """`can.Bus(**arguments)`; an argument the interface refuses is a `can.CanInitializationError`."""
+    try:
+        return can.Bus(**arguments)
+    except (TypeError, ValueError) as exc:
+        raise can.CanInitializationError(f"{exc}") from None
+
+
+def stop_all(group: DriveGroup) -> None:
+    """Quick stop, then disable, every drive that still answers; whatever fails is logged."""
+    for step in (group.quick_stop, group.bring_down):
+        try:
+            step()
+        except Exception as exc:
+            log.error("%s: %s", step.__name__, exc)
+
+
+def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
+    """The servo side of one run (see the module's docstring); every outcome goes to `conn`."""
+    machine = spec.machine
+    records = CycleRecords(spec.records[1], spec.records[0])
+    frames = Ring.attach(spec.frames[0], FRAME, spec.frames[1])
+    ring = Ring.attach(spec.setpoints[0], SETPOINT, spec.setpoints[1])
+    commands = CommandSlot(Slot.attach(spec.commands, COMMAND))
+    bus = group = None
+    try:
+        try:
+            bus = CapturedBus(open_bus(spec.bus), frames)
+        except (OSError, can.CanError) as exc:
+            conn.send(("unreachable", getattr(exc, "strerror", None) or str(exc)))
+            return
+        group = drive_group(machine, bus)
+        conn.send(("frames", group.frames_per_cycle()))
+        with group:
+            try:
+                counts = group.configure()
+            except DriveError as exc:
+                conn.send(("failed", str(exc)))
+                return
+            conn.send(("configured", counts))
+            verdict = conn.recv()
+            if verdict[0] != "go":
+                group.bring_down()
+                return
+            total = verdict[1]                                   # setpoint rows of the validated job
+            try:
+                group.enable(counts)
+            except DriveError as exc:
+                conn.send(("failed", str(exc)))
+                return
+            loop = ServoLoop(group, SetpointFeed(ring, total), machine.motion.cycle_time, spec.checks,
+                             records, stop, lambda row: stop_targets(machine, row), commands)
+            with _realtime(spec.realtime):
+                result = loop.run()                              # a fault inside is its result
+            down = None
+            try:
+                group.bring_down()
+            except DriveError as exc:
+                down = str(exc)
+                log.error("bring-down: %s", exc)
+            conn.send(("result", result, [str(f) for f in group.faults.log], group.send_retries, down))
+    except BaseException as exc:
+        reason = f"{type(exc).__name__} in the servo: {exc}"
+        log.exception("%s", reason)
+        if group is not None:
+            stop_all(group)
+        try:
+            conn.send(("failed", reason))
+        except OSError:
+            pass
+    finally:
+        if bus is not None:
+            bus.shutdown()
+        for block in (frames, ring, commands.slot):
+            block.close()
+        records.close()
+
+
+def stop_targets(machine: Machine, row: np.ndarray) -> np.ndarray:
+    """The controlled stop from the state of a setpoint row, then a hold: counts."""
+    ramp = controlled_stop(machine, row["position"], row["velocity"], row["acceleration"])
+    log.info("controlled stop: %d cycles of ramp", len(ramp))
+    return held(encode(machine, ramp))
+
+
+class _realtime:
+    """SCHED_FIFO and locked memory if wanted, the GIL handed over quickly (where other threads
+    share it: the `ServoThread`), and no collector pause in the middle of the job."""
+
+    def __init__(self, wanted: bool):
+        self.wanted = wanted
+
+    def __enter__(self):
+        self.status = realtime_setup() if self.wanted else None
+        self.interval = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL)
+        gc.collect()
+        gc.disable()
+
+    def __exit__(self, *exc):
+        gc.enable()
+        sys.setswitchinterval(self.interval)
+        if self.status is not None:
+            realtime_restore(self.status)
+
+
+# ------------------------------------------------------------------- the two ways to run it
+class ServoThread:
+    """`serve` in a thread of this process: for the `virtual` bus, whose frames stay in the process."""
+
+    def __init__(self, spec: ServoSpec):
+        self.conn, theirs = multiprocessing.Pipe()
+        self.stop = StopRequest()
+        self._thread = threading.Thread(target=serve, args=(spec, theirs, self.stop), name="servo", daemon=True)
+        self._thread.start()
+
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def join(self, timeout: float | None = None) -> None:
+        self._thread.join(timeout)
+
+    def kill(self) -> None:
+        """A thread cannot be killed: the drives are brought down over another connection."""
+
+    exitcode = None
+
+
+class ServoProcess:
+    """`serve` in a process of its own, pinned to the last core where there is more than one."""
+
+    def __init__(self, spec: ServoSpec):
+        context = multiprocessing.get_context("spawn")
+        self.conn, theirs = context.Pipe()
+        self._process = context.Process(target=_main, args=(spec, theirs, os.getpid()), name="orthoglide-servo",
+                                        daemon=True)
+        self._process.start()
+        theirs.close()
+
+    def alive(self) -> bool:
+        return self._process.is_alive()
+
+    def join(self, timeout: float | None = None) -> None:
+        self._process.join(timeout)
+
+    def kill(self) -> None:
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join()
+
+    @property
+    def exitcode(self) -> int | None:
+        return self._process.exitcode
+
+
+def _main(spec: ServoSpec, conn, parent: int) -> None:
+    """The servo process: log records go to the main process, signals are the main process's to give."""
+    lock = threading.Lock()
+    root = logging.getLogger()
+    root.handlers[:] = [_PipeHandler(conn, lock)]
+    root.setLevel(logging.INFO)
+    stop = StopRequest()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)       # Ctrl-C reaches the main process, which says stop
+    signal.signal(signal.SIGTERM, lambda *_: stop("the controller's main process died", signal.SIGTERM))
+    _die_with(parent)
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) > 1:
+        os.sched_setaffinity(0, {cores[-1]})
+    serve(spec, _LockedConnection(conn, lock), stop)
+
+
+def _die_with(parent: int) -> None:
+    """SIGTERM when the main process dies (Linux), so that the loop stops the job instead of running on."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        log.warning("the servo process cannot ask to be told of the main process's death")
+    if os.getppid() != parent:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+class _LockedConnection:
+    """The pipe shared by `serve` and the log handler (canopen logs from its own thread)."""
+
+    def __init__(self, conn, lock: threading.Lock):
+        self._conn, self._lock = conn, lock
+
+    def send(self, message) -> None:
+        with self._lock:
+            self._conn.send(message)
+
+    def recv(self):
+        return self._conn.recv()
+
+
+class _PipeHandler(logging.Handler):
+    def __init__(self, conn, lock: threading.Lock):
+        super().__init__()
+        self._conn, self._lock = conn, lock
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            message = record.getMessage()
+            state = {"name": record.name, "levelno": record.levelno, "levelname": record.levelname,
+                     "msg": message, "args": None, "created": record.created, "msecs": record.msecs,
+                     "exc_text": self.formatter.formatException(record.exc_info) if record.exc_info
+                     and self.formatter else (logging.Formatter().formatException(record.exc_info)
+                                              if record.exc_info else None)}
+            with self._lock:
+                self._conn.send(("log", state))
+        except Exception:
+            self.handleError(record)

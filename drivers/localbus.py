@@ -1,0 +1,185 @@
+"""A CAN bus between processes of one machine, with nothing in the kernel: Unix datagram sockets.
+
+python-can's `virtual` bus delivers frames between connections of one process only,
+and the controller's servo loop, the simulated drives and the operator's tools are
+separate processes. `udp_multicast` would cross processes, but it needs a multicast
+route on the loopback (which a stock `lo` does not have, and adding one takes root)
+and the `msgpack` package; this bus needs neither.
+
+Every connection to channel C listens on one Unix socket in C's directory (under
+`$XDG_RUNTIME_DIR`, or the temporary directory, in a folder only its user may enter)
+and connects to every socket already there: a full mesh of SOCK_SEQPACKET connections,
+each frame one 16-byte packet (SocketCAN's `can_frame` layout) to every other
+connection, as a CAN bus delivers every frame to every other node. Datagram sockets
+would need no connections, but Linux queues at most `net.unix.max_dgram_qlen` (10)
+datagrams per receiver: about one cycle of this machine's frames. Sending never waits:
+a receiver whose queue is full loses the frame, as a CAN controller whose receive FIFO
+overflows does, and the bus counts it (`overruns`). A peer that closed or died is
+dropped; a socket file a killed process left behind is removed by the next to find it.
+Frames of one sender arrive in order; there is no order across senders.
+
+Registered as python-can interface `local` (see pyproject.toml):
+`can.Bus(interface="local", channel="orthoglide")`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import select
+import socket
+import struct
+import tempfile
+import time
+from pathlib import Path
+
+import can
+
+logger = logging.getLogger(__name__)
+
+_FRAME = struct.Struct("<IB3x8s")       # SocketCAN's can_frame: id with flags, dlc, data
+_EFF, _RTR, _ERR = 0x80000000, 0x40000000, 0x20000000
+
+
+def channel_directory(channel: str) -> Path:
+    """Where the sockets of `channel` live: private to this user."""
+    if not channel or "/" in channel or channel.startswith("."):
+        raise can.CanInitializationError(f"local bus channel {channel!r}: a plain name is needed")
+    root = Path(os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()) / f"orthoglide-can-{os.getuid()}"
+    root.mkdir(mode=0o700, exist_ok=True)
+    if root.stat().st_uid != os.getuid() or root.stat().st_mode & 0o077:
+        raise can.CanInitializationError(f"local bus: {root} is not private to this user")
+    directory = root / channel
+    directory.mkdir(mode=0o700, exist_ok=True)
+    return directory
+
+
+class LocalBus(can.BusABC):
+    """One connection to a local channel; every frame sent reaches every other connection."""
+
+    _count = 0
+
+    def __init__(self, channel: str = "orthoglide", **kwargs):
+        self._channel = str(channel)
+        self.channel_info = f"local {channel}"
+        self._directory = channel_directory(self._channel)
+        LocalBus._count += 1
+        self._path = self._directory / f"{os.getpid()}.{LocalBus._count}"
+        self._poll = select.epoll()
+        self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self._peers: dict[int, socket.socket] = {}        # by file descriptor
+        try:
+            self._listener.bind(str(self._path))
+            self._listener.listen(16)
+            self._listener.setblocking(False)
+            self._poll.register(self._listener, select.EPOLLIN)
+            for name in sorted(os.listdir(self._directory)):
+                if name != self._path.name:
+                    self._connect(self._directory / name)
+        except OSError as exc:
+            self._close()
+            raise can.CanInitializationError(f"local bus {channel}: {exc}") from None
+        self.overruns = 0               # frames a full peer queue did not take
+        self._ready: list[tuple[int, int]] = []
+        super().__init__(channel=channel, **kwargs)
+
+    def _connect(self, path: Path) -> None:
+        peer = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            peer.connect(str(path))
+        except (ConnectionRefusedError, FileNotFoundError):
+            peer.close()                 # a peer that left without closing: remove what it left
+            path.unlink(missing_ok=True)
+            return
+        self._add(peer)
+
+    def _add(self, peer: socket.socket) -> None:
+        peer.setblocking(False)
+        self._peers[peer.fileno()] = peer
+        self._poll.register(peer, select.EPOLLIN)
+
+    def _drop(self, fd: int) -> None:
+        peer = self._peers.pop(fd)
+        self._poll.unregister(peer)
+        peer.close()
+
+    def fileno(self) -> int:
+        return self._poll.fileno()
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        cob = msg.arbitration_id | (_EFF if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0) \
+            | (_ERR if msg.is_error_frame else 0)
+        data = bytes(msg.data)
+        if len(data) > 8:
+            raise can.CanOperationError("local bus: CAN FD frames are not carried")
+        frame = _FRAME.pack(cob, len(data), data)
+        self._accept()
+        for fd, peer in tuple(self._peers.items()):
+            try:
+                peer.send(frame)
+            except BlockingIOError:
+                self.overruns += 1
+            except OSError:              # the peer closed or died
+                self._drop(fd)
+
+    def _accept(self) -> None:
+        """Take the connections of peers that joined since."""
+        while True:
+            try:
+                peer, _ = self._listener.accept()
+            except BlockingIOError:
+                return
+            self._add(peer)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            while self._ready:
+                fd, _ = self._ready.pop()
+                frame = self._read(fd)
+                if frame is not None:
+                    return self._message(frame), False
+            left = -1 if deadline is None else max(0.0, deadline - time.monotonic())
+            self._ready = self._poll.poll(left)
+            if not self._ready:
+                return None, False
+
+    def _read(self, fd: int) -> bytes | None:
+        if fd == self._listener.fileno():
+            self._accept()
+            return None
+        peer = self._peers.get(fd)
+        if peer is None:
+            return None
+        try:
+            frame = peer.recv(_FRAME.size)
+        except BlockingIOError:
+            return None
+        except OSError:
+            frame = b""
+        if not frame:                    # the peer closed its end
+            self._drop(fd)
+            return None
+        self._ready.append((fd, 0))      # it may hold more: read it again before polling
+        return frame
+
+    def _message(self, frame: bytes) -> can.Message:
+        cob, dlc, data = _FRAME.unpack(frame)
+        return can.Message(timestamp=time.time(), arbitration_id=cob & 0x1FFFFFFF, is_extended_id=bool(cob & _EFF),
+                           is_remote_frame=bool(cob & _RTR), is_error_frame=bool(cob & _ERR), dlc=dlc,
+                           data=data[:dlc], channel=self._channel, is_rx=True, check=False)
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._close()
+
+    def _close(self) -> None:
+        for fd in tuple(self._peers):
+            self._drop(fd)
+        self._poll.close()
+        self._listener.close()
+        self._path.unlink(missing_ok=True)
+
+    @staticmethod
+    def _detect_available_configs() -> list[dict]:
+        return []
