@@ -63,7 +63,7 @@ def test_the_plan_sits_on_the_soft_limit_and_check_passes(case, capsys):
 def test_no_setpoint_and_no_encoded_target_leaves_the_travel(case):
     job, joint, side = case
     machine = job.machine
-    report = check_job(job, machine.home)
+    report = check_job(job, machine.home, keep_stream=True)
     assert report.ok, report.problems
     for position in (report.stream.position, decode(machine, report.validation.targets)):
         assert np.all(position >= machine.lower) and np.all(position <= machine.upper)

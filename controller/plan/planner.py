@@ -49,6 +49,7 @@ class Plan:
     objective: str = "kappa"                      # what `optimal` and `global` minimised
     events: tuple[tuple[int, ToolEvent], ...] = ()  # (sample, event): the tool events, at rest, in order
     blended: BlendedPath | None = None            # the path followed: blends, merges, stops, deviation
+    first: int = 0                                # the job's sample index of row 0 (a window of the plan)
 
     @property
     def worst(self) -> int:
@@ -66,56 +67,141 @@ class Plan:
 
 def sample_times(duration: float, step: float) -> np.ndarray:
     """0, step, 2 step, ... up to the first sample at or after `duration` (clamped there)."""
-    count = int(np.ceil(duration / step - 1e-9))
-    return np.minimum(step * np.arange(count + 1), duration)
+    return _times(duration, step, 0, sample_count(duration, step))
 
 
-def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None,
-             time_scale: float = 1.0) -> Plan:
-    """Plan the job's path with its strategy (or `strategy`); raises `PlanError`.
+def sample_count(duration: float, step: float) -> int:
+    return int(np.ceil(duration / step - 1e-9)) + 1
+
+
+def _times(duration: float, step: float, first: int, stop: int) -> np.ndarray:
+    """Samples first .. stop - 1 of `sample_times`, the same numbers whatever the window."""
+    return np.minimum(step * np.arange(first, stop), duration)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """What a plan needs that is sized by the path, not by the job's cycles: the path,
+    its time law and the strategy's choice of the table position, so that the poses of any
+    window of samples can be planned alone (`plan_rows`) and agree, bit for bit, with the
+    same samples of the whole plan."""
+
+    job: Job
+    strategy: str
+    blended: BlendedPath
+    law: TimeLaw
+    step: float
+    count: int                       # samples
+    start: float                     # the table's position at the first sample
+    notes: tuple[str, ...]
+    events: tuple[tuple[int, ToolEvent], ...]
+    spline: redundancy.BSpline | None = None            # global
+    least_norm: tuple | None = None                     # least_norm: (nodes, rho1, slopes) in arc length
+
+    @property
+    def duration(self) -> float:
+        return self.law.duration
+
+    def xy(self, t: np.ndarray) -> np.ndarray:
+        return self.blended.path.point(self.law.sample(t)[0])
+
+    def table(self, first: int, stop: int) -> np.ndarray:
+        """rho1 at samples first .. stop - 1."""
+        t = _times(self.duration, self.step, first, stop)
+        if self.strategy == "fixed":
+            rho1 = np.full(len(t), self.start)
+        elif self.strategy == "least_norm":
+            rho1 = redundancy.hermite(*self.least_norm, self.law.sample(t)[0])
+        elif self.strategy == "global":
+            rho1 = self.spline(t)
+        else:                            # optimal: from an anchor of the per-point search to one
+            every = redundancy.ANCHOR_EVERY
+            low, high = first - first % every, min(self.count - 1, -(-(stop - 1) // every) * every)
+            rho1 = redundancy.path_optimum(self.job.machine, self.xy(_times(self.duration, self.step, low, high + 1)),
+                                           self.job.objective)[first - low:stop - low]
+            if first == 0:               # the same start as the others, to the last bit
+                rho1[0] = self.start
+        return rho1
+
+
+def schedule_job(job: Job, strategy: str | None = None, *, step: float | None = None,
+                 time_scale: float = 1.0) -> Schedule:
+    """The job's path, time law and table schedule; raises `PlanError`.
 
     `time_scale` > 1 runs the whole job that many times slower, s'(t) = s(t / scale):
     every axis slows down together and the poses along the path stay the same.
     """
     machine = job.machine
     strategy = strategy or job.strategy
+    if strategy not in ("fixed", "optimal", "least_norm", "global"):
+        raise PlanError(f"unknown strategy '{strategy}'")
     blended, law = timed_path(job)
     law = law.scaled(time_scale)
-    path = blended.path
-    t = sample_times(law.duration, step or machine.motion.cycle_time)
-    s, _, _ = law.sample(t)
-    xy = path.point(s)
+    step = step or machine.motion.cycle_time
+    count = sample_count(law.duration, step)
     if strategy == "optimal" and job.initial_table_position is not None:
         raise PlanError(f"optimal chooses the table position at every path point, the first included: "
                         f"initial_table_position ({job.initial_table_position:g} m) cannot be kept (the approach "
                         f"move takes the machine to the first pose); give it with fixed, least_norm or global")
-    start = _start_table_position(job, xy[:1])
+    first_xy = blended.path.point(law.sample(_times(law.duration, step, 0, 1))[0])
+    start = _start_table_position(job, first_xy)
     notes: list[str] = []
-    if strategy == "fixed":
-        rho1 = np.full(len(t), start)
-    elif strategy == "optimal":
-        rho1 = redundancy.path_optimum(machine, xy, job.objective)
-    elif strategy == "least_norm":
-        rho1 = redundancy.least_norm(machine, path.point, path.tangent, s, start)
+    events = tuple((_first_sample_at(law.arrivals[joint] - 1e-12, law.duration, step, count), event)
+                   for joint, event in blended.events)
+    schedule = Schedule(job, strategy, blended, law, step, count, start, (), events)
+    if strategy == "least_norm":
+        length = float(law.sample(_times(law.duration, step, count - 1, count))[0][0])
+        path = blended.path
+        schedule = replace(schedule, least_norm=redundancy.least_norm_nodes(machine, path.point, path.tangent,
+                                                                            length, start))
     elif strategy == "global":
-        rho1 = _global(job, path, law, t, start, notes)
-    else:
-        raise PlanError(f"unknown strategy '{strategy}'")
-    if strategy == "optimal":                  # the same start as the others, to the last bit
-        rho1[0] = start
-    rho = kin.inverse(machine.geometry, xy, rho1)
-    _check_poses(machine, t, xy, rho, strategy)
+        schedule = replace(schedule, spline=_global(schedule, notes))
+    return replace(schedule, notes=tuple(notes))
+
+
+def _first_sample_at(time: float, duration: float, step: float, count: int) -> int:
+    """The first sample at or after `time` (count if none): a search of `sample_times` without the array."""
+    def at(i: int) -> float:
+        return float(_times(duration, step, i, i + 1)[0])
+
+    i = min(max(0, int(np.ceil(time / step))), count)
+    while i > 0 and at(i - 1) >= time:
+        i -= 1
+    while i < count and at(i) < time:
+        i += 1
+    return i
+
+
+def plan_rows(schedule: Schedule, first: int, stop: int, assembly: int | None = None) -> Plan:
+    """The poses of samples first .. stop - 1, checked; `assembly` that of the first sample
+    (None: this window's first). Raises `PlanError` naming the sample's index in the job."""
+    machine = schedule.job.machine
+    strategy = schedule.strategy
+    t = _times(schedule.duration, schedule.step, first, stop)
+    xy = schedule.xy(t)
+    rho = kin.inverse(machine.geometry, xy, schedule.table(first, stop))
+    _check_poses(machine, t, xy, rho, strategy, first)
     k = kin.kappa(machine.geometry, xy, rho, with_table=strategy != "fixed")
     w = kin.manipulability(machine.geometry, xy, rho, with_table=strategy != "fixed")
-    assembly = kin.assembly_mode(machine.geometry, xy, rho)
-    if np.any(assembly != assembly[0]):
-        i = int(np.argmax(assembly != assembly[0]))
-        raise PlanError(f"path point {i} (t = {t[i]:.4f} s) crosses a parallel singularity")
+    modes = kin.assembly_mode(machine.geometry, xy, rho)
+    assembly = int(modes[0]) if assembly is None else assembly
+    if np.any(modes != assembly):
+        i = int(np.argmax(modes != assembly))
+        raise PlanError(f"path point {first + i} (t = {t[i]:.4f} s) crosses a parallel singularity")
     on_limit = np.any((rho <= machine.soft_lower + LIMIT_TOLERANCE) | (rho >= machine.soft_upper - LIMIT_TOLERANCE),
                       axis=1)
-    events = tuple((int(np.searchsorted(t, law.arrivals[joint] - 1e-12)), event) for joint, event in blended.events)
-    return Plan(strategy, t, xy, rho, k, int(assembly[0]), on_limit, tuple(notes), w, job.objective.name,
-                events, blended)
+    return Plan(strategy, t, xy, rho, k, assembly, on_limit, schedule.notes, w, schedule.job.objective.name,
+                schedule.events, schedule.blended, first)
+
+
+def plan_job(job: Job, strategy: str | None = None, *, step: float | None = None,
+             time_scale: float = 1.0) -> Plan:
+    """Plan the whole of the job's path with its strategy (or `strategy`); raises `PlanError`.
+
+    `time_scale` > 1 runs the whole job that many times slower (see `schedule_job`).
+    """
+    schedule = schedule_job(job, strategy, step=step, time_scale=time_scale)
+    return plan_rows(schedule, 0, schedule.count)
 
 
 def timed_path(job: Job) -> tuple[BlendedPath, TimeLaw]:
@@ -134,12 +220,11 @@ def _start_table_position(job: Job, first_xy: np.ndarray) -> float:
     return float(start)
 
 
-def _global(job: Job, path, law, t: np.ndarray, start: float, notes: list[str]) -> np.ndarray:
-    machine = job.machine
+WINDOW_SAMPLES = 65536      # samples checked at a time where a whole-path property is wanted
 
-    def xy_at(times: np.ndarray) -> np.ndarray:
-        return path.point(law.sample(times)[0])
 
+def _global(schedule: Schedule, notes: list[str]) -> redundancy.BSpline:
+    job, machine, start = schedule.job, schedule.job.machine, schedule.start
     # The schedule is optimised at its knots only; an objective whose optimum hugs the
     # singularity margin (1/w) can dip below it between knots. Then plan again with the
     # margin widened at the knots (and at the start, unless the job fixes it), which is
@@ -148,25 +233,31 @@ def _global(job: Job, path, law, t: np.ndarray, start: float, notes: list[str]) 
     for guard in GLOBAL_MARGIN_GUARDS:
         knots_machine = replace(machine, motion=replace(machine.motion, singularity_margin=margin * guard))
         if guard > 1 and job.initial_table_position is None:
-            start = float(redundancy.per_point_optimum(knots_machine, xy_at(t[:1]), job.objective)[0])
+            start = float(redundancy.per_point_optimum(knots_machine, schedule.xy(np.zeros(1)), job.objective)[0])
         try:
-            spline = redundancy.global_schedule(knots_machine, xy_at, law.duration, start, job.objective)
+            spline = redundancy.global_schedule(knots_machine, schedule.xy, schedule.duration, start, job.objective)
         except ValueError as exc:
             raise PlanError(str(exc)) from None
-        rho1 = spline(t)
-        xy = xy_at(t)
-        parallel, serial = kin.singularity_distances(machine.geometry, xy, kin.inverse(machine.geometry, xy, rho1))
-        if np.all(np.minimum(parallel, serial) >= margin):
+        if all(_clear_of_singularities(machine, schedule, spline, first, min(first + WINDOW_SAMPLES, schedule.count))
+               for first in range(0, schedule.count, WINDOW_SAMPLES)):
             if guard > 1:
                 notes.append(f"global: singularity margin widened {guard:g}x at the knots to keep it between them")
             break
-    return rho1
+    return spline
 
 
-def _check_poses(machine: Machine, t: np.ndarray, xy: np.ndarray, rho: np.ndarray, strategy: str) -> None:
+def _clear_of_singularities(machine: Machine, schedule: Schedule, spline, first: int, stop: int) -> bool:
+    t = _times(schedule.duration, schedule.step, first, stop)
+    xy = schedule.xy(t)
+    parallel, serial = kin.singularity_distances(machine.geometry, xy, kin.inverse(machine.geometry, xy, spline(t)))
+    return bool(np.all(np.minimum(parallel, serial) >= machine.motion.singularity_margin))
+
+
+def _check_poses(machine: Machine, t: np.ndarray, xy: np.ndarray, rho: np.ndarray, strategy: str,
+                 first: int = 0) -> None:
     """Refuse the first pose that is unreachable, outside the soft limits or too close to a singularity."""
     def fail(i: int, what: str) -> None:
-        raise PlanError(f"{strategy}: path point {i} (t = {t[i]:.4f} s) at ({xy[i, 0]:.6g}, {xy[i, 1]:.6g}) m: {what}")
+        raise PlanError(f"{strategy}: path point {first + i} (t = {t[i]:.4f} s) at ({xy[i, 0]:.6g}, {xy[i, 1]:.6g}) m: {what}")
 
     bad = ~np.all(np.isfinite(rho), axis=1)
     if bad.any():

@@ -25,6 +25,8 @@ from orthoglide.config.machine import Machine
 from orthoglide.plan.objective import KAPPA, cost
 
 GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+WINDOW_KNOTS = 256          # `global`'s receding window: about 23 s of path on the shipped machine
+OVERLAP_KNOTS = 96          # knots of each window that the next one plans again
 EDGE_BISECTIONS = 30        # a grid cell of 32 mm halved 30 times: 3e-11 m
 
 
@@ -75,7 +77,10 @@ def per_point_optimum(machine: Machine, xy: np.ndarray, objective: Objective = K
     return best_x
 
 
-def path_optimum(machine: Machine, xy: np.ndarray, objective: Objective = KAPPA, anchor_every: int = 16,
+ANCHOR_EVERY = 16           # `path_optimum`'s full search: every 16th point of a path
+
+
+def path_optimum(machine: Machine, xy: np.ndarray, objective: Objective = KAPPA, anchor_every: int = ANCHOR_EVERY,
                  chunk: int = 4096) -> np.ndarray:
     """`per_point_optimum` along a path, whose consecutive points are close: the same optima, far faster.
 
@@ -87,7 +92,9 @@ def path_optimum(machine: Machine, xy: np.ndarray, objective: Objective = KAPPA,
     not converge, ends worse, or the minimum sits on an edge of the admissible set (a soft
     limit, a singularity margin), the points of that gap get the full search too. What stays assumed: no better basin appears and vanishes again
     between two anchors (16 points: 16 ms of path at the 1 ms cycle). Memory is bounded
-    by `chunk` points at a time, whatever the path's length.
+    by `chunk` points at a time, whatever the path's length. A point's result depends only
+    on the anchors on either side: a run over a piece of a path that starts on an anchor
+    and ends on one gives the whole run's results there, bit for bit.
     """
     count = len(xy)
     result = np.full(count, np.nan)
@@ -200,13 +207,19 @@ def _keep_best(point: np.ndarray, x: np.ndarray, value: np.ndarray, best_x: np.n
 
 def least_norm(machine: Machine, path_point, path_tangent, s: np.ndarray, rho1_start: float,
                step: float = 1e-3) -> np.ndarray:
-    """rho1 at arc lengths s (sorted) integrating d rho/ds = J^+ dr_c/ds from rho1_start.
+    """rho1 at arc lengths s (sorted, s[-1] the path's end) integrating d rho/ds = J^+ dr_c/ds from rho1_start."""
+    return hermite(*least_norm_nodes(machine, path_point, path_tangent, float(s[-1]), rho1_start, step), s)
+
+
+def least_norm_nodes(machine: Machine, path_point, path_tangent, length: float, rho1_start: float,
+                     step: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(nodes, rho1, d rho1/ds) integrating d rho/ds = J^+ dr_c/ds from rho1_start over [0, length].
 
     Classical RK4 on a uniform grid in s (the least-norm motion depends on the path,
-    not on the time law), then cubic Hermite interpolation with the exact slopes.
+    not on the time law); `hermite` interpolates it with the exact slopes. The nodes
+    are sized by the path's length (one per `step`), not by the job's cycles.
     """
     geometry = machine.geometry
-    length = float(s[-1])
     steps = max(1, int(np.ceil(length / step)))
     h = length / steps
     # the path at every node and midpoint, evaluated at once; only rho1 is sequential
@@ -229,7 +242,7 @@ def least_norm(machine: Machine, path_point, path_tangent, s: np.ndarray, rho1_s
             values[i + 1], slopes[i + 1] = y, k1
     except (ValueError, ZeroDivisionError):      # the links cannot reach: no motion from here on
         values[i + 1:], slopes[i + 1:] = np.nan, np.nan
-    return hermite(np.linspace(0.0, length, steps + 1), values, slopes, s)
+    return np.linspace(0.0, length, steps + 1), values, slopes
 
 
 def hermite(nodes: np.ndarray, values: np.ndarray, slopes: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -270,7 +283,8 @@ class BSpline:
 
 
 def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float, objective: Objective = KAPPA,
-                    grid_cells: int = 400, acceleration_bins: int = 8) -> BSpline:
+                    grid_cells: int = 400, acceleration_bins: int = 8, window: int = WINDOW_KNOTS,
+                    overlap: int = OVERLAP_KNOTS) -> BSpline:
     """Dynamic programming over the B-spline's control points on a grid of table positions.
 
     The state at knot k is (c_k, c_k - c_{k-1}); a transition picks c_{k+1}. The curve's
@@ -282,6 +296,12 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
 
     The grid has `grid_cells` cells over the table's travel; the knot interval is chosen
     so that the acceleration limit spans `acceleration_bins` cells per knot.
+
+    A job of more than `window` knots is solved in receding windows of `window` knots:
+    each window starts from the state the previous one committed, ends free (the last at
+    rest), and commits its first `window - overlap` knots; the worst cost committed so
+    far is the bar below which a later window minimises the sum. Memory is bounded by
+    the window, whatever the job's length.
     """
     table = machine.joints[0]
     grid_step = (table.soft_max - table.soft_min) / grid_cells
@@ -295,12 +315,6 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     n, start = len(grid), below
     d_values = np.arange(-w, w + 1)
     e_values = np.arange(-a, a + 1)
-    times = dt * np.arange(knots + 1)
-    xy = xy_at(times)                                               # (knots+1, 2)
-    # knot costs: kappa at knot k of value grid[i] + e*grid_step/6, shape (knots+1, n, 2a+1)
-    values = grid[None, :, None] + e_values[None, None, :] * grid_step / 6
-    knot_cost, _ = admissible_cost(machine, xy[:, None, None, :], np.broadcast_to(values, (knots + 1, n, 2 * a + 1)),
-                                   objective)
 
     # the gathers of every transition "d_k = d_{k+1} - e" are the same at every knot:
     # flat indices into the (n, 2w+1) state table, rows of the cost table, and +inf
@@ -315,41 +329,67 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
         flat = rows * width + np.clip(src_d + w, 0, width - 1)[None, :]
         gathers.append((int(e), flat, np.where(ok, 0.0, np.inf)))
 
-    def solve(combine, allowed: float):
-        """Forward DP; returns the best total and the chosen control-point indices."""
-        c = np.where(knot_cost <= allowed, knot_cost, np.inf)
+    def knot_costs(first: int, last: int) -> np.ndarray:
+        """Cost at knots first..last of value grid[i] + e*grid_step/6: shape (last - first + 1, n, 2a+1)."""
+        xy = xy_at(dt * np.arange(first, last + 1))
+        values = grid[None, :, None] + e_values[None, None, :] * grid_step / 6
+        return admissible_cost(machine, xy[:, None, None, :],
+                               np.broadcast_to(values, (len(xy), n, 2 * a + 1)), objective)[0]
+
+    def solve(cost, first: int, last: int, state: tuple[int, int], combine, allowed: float):
+        """Forward DP from `state` (i_first, d_first) through knots first..last, at rest at the end
+        if `last` is the job's last knot; the best total and the states (i_k, d_k), k = first..last."""
+        c = np.where(cost <= allowed, cost, np.inf)
         total = np.full((n, width), np.inf)
-        total[start, w] = c[0, start, a]                # c_0 = c_1 = start: d_1 = 0
+        i0, d0 = state
+        total[i0, d0 + w] = c[0, i0, a] if first == 1 else (0.0 if combine is np.add else -np.inf)
         back = []
         candidate = np.empty((n, width))
-        for k in range(1, knots):                       # choose c_{k+1}: cost at knot k
+        for k in range(first, last):                    # choose c_{k+1}: cost at knot k
             flat_total = total.ravel()
             new = np.full((n, width), np.inf)
             arg = np.zeros((n, width), dtype=np.int16)
             for e, flat, penalty in gathers:            # d_{k+1} = d_k + e
-                combine(np.take(flat_total, flat), np.take(c[k, :, e + a], rows), out=candidate)
+                combine(np.take(flat_total, flat), np.take(c[k - first + 1, :, e + a], rows), out=candidate)
                 candidate += penalty
                 better = candidate < new
                 np.copyto(new, candidate, where=better)
                 np.putmask(arg, better, e)
             total = new
             back.append(arg)
-        # the last transitions must come to rest: d_M = d_{M+1} = 0, cost at knot M with e = 0
-        final = combine(total[:, w], c[knots, :, a])
-        end = int(np.argmin(final))
-        best = final[end]
-        indices = [end, end]                           # c_{M+1}, c_M  (d_{M+1} = 0)
-        i, d = end, 0
+        if last == knots:          # the last transitions must come to rest: d_M = d_{M+1} = 0, cost at knot M with e = 0
+            final = combine(total[:, w], c[-1, :, a])
+            i, d = int(np.argmin(final)), 0
+            best = final[i]
+        else:                      # a free end: the next window goes on from it
+            i, d = np.unravel_index(int(np.argmin(total)), total.shape)
+            i, d = int(i), int(d) - w
+            best = total[i, d + w]
+        states = [(i, d)]
         for arg in reversed(back):                      # walk back from (i_k, d_k)
             e = int(arg[i, d + w])
             i, d = i - d, d - e
-            indices.append(i)
-        return best, indices
+            states.append((i, d))
+        return best, states[::-1]
 
-    worst, _ = solve(np.maximum, np.inf)
-    if not np.isfinite(worst):
-        raise ValueError("no table schedule within the table's limits keeps every pose admissible")
-    _, indices = solve(np.add, worst * (1 + 1e-12))
-    indices = indices[::-1]                              # c_1 .. c_{M+1}
-    control = np.concatenate([[grid[start], grid[start]], grid[np.array(indices)]])
-    return BSpline(control, dt)
+    def window_states(first: int, last: int, state: tuple[int, int], committed_worst: float):
+        cost = knot_costs(first - 1, last)              # knot first - 1 .. last: row 0 is knot first - 1
+        worst, _ = solve(cost, first, last, state, np.maximum, np.inf)
+        if not np.isfinite(worst):
+            raise ValueError("no table schedule within the table's limits keeps every pose admissible")
+        worst = max(worst, committed_worst)
+        _, states = solve(cost, first, last, state, np.add, worst * (1 + 1e-12))
+        return worst, states
+
+    indices = [start, start]                             # c_{-1}, c_0
+    state, first, worst = (start, 0), 1, -np.inf         # c_1 = start, d_1 = 0
+    commit = max(1, window - overlap)
+    while True:
+        last = knots if knots - first <= window else first + window
+        worst, states = window_states(first, last, state, worst)
+        if last == knots:
+            indices += [i for i, _ in states] + [states[-1][0]]          # c_first .. c_M, c_{M+1} = c_M
+            break
+        indices += [i for i, _ in states[:commit]]                       # c_first .. c_{first + commit - 1}
+        first, state = first + commit, states[commit]
+    return BSpline(grid[np.array(indices)], dt)

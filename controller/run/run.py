@@ -90,10 +90,10 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     report = check_job(job, machine.home)                         # 1: before any bus is opened
     if not report.ok:
         raise RunRefused("; ".join(report.problems))
-    plan = report.plan
+    first = report.check
     stop = StopRequest()
     log_dir = Path(log_dir)
-    records = CycleRecords(_capacity(job, plan))
+    records = CycleRecords(_capacity(job, first.planned_duration))
     with ExitStack() as stack:
         runlog = RunLog(log_dir, records, on_failure=stop)      # a log that cannot be written stops the job
         arguments = bus_arguments(machine, interface, channel)
@@ -104,7 +104,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         if interface == "virtual" and simulated is None:
             drives = SimulatedDrives(interface, channel, [d.node_id for d in machine.drives],
                                      positions=home_counts_of(machine, machine.home if machine.home is not None
-                                                              else plan.rho[0]), eds=[d.eds for d in machine.drives])
+                                                              else first.first_pose), eds=[d.eds for d in machine.drives])
             drives.start()
             stack.callback(drives.stop)
         bus = runlog.start_capture(open_bus(arguments), channel)     # bus.log from this connection
@@ -130,7 +130,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
             raise RunFailed(str(exc)) from None
         pose = decode(machine, counts[None])[0]
         summary["start_pose"] = pose
-        report = check_job(job, pose, plan)                       # 3: from where the drives are
+        report = check_job(job, pose, keep_stream=True)           # 3: from where the drives are (held whole, for now)
         if not report.ok or np.any(report.validation.targets[0] != counts):
             problems = report.problems or [f"first targets {report.validation.targets[0].tolist()} differ from "
                                            f"the drives' positions {counts.tolist()}"]
@@ -228,10 +228,10 @@ def _stop_all(group: DriveGroup) -> None:
             log.error("%s: %s", step.__name__, exc)
 
 
-def _capacity(job: Job, plan) -> int:
+def _capacity(job: Job, planned_duration: float) -> int:
     """Log rows for the longest the run can take: the path, an approach and a stop."""
     cycle = job.machine.motion.cycle_time
-    return int((plan.t[-1] * sp.MAX_TIME_SCALE + 60.0) / cycle)
+    return int((planned_duration * sp.MAX_TIME_SCALE + 60.0) / cycle)
 
 
 @contextmanager

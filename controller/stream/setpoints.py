@@ -101,48 +101,95 @@ class Follower:
             out_p[k], out_v[k], out_a[k] = p, v, a
 
 
-def _waypoint_states(plan: Plan, every: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Waypoint indices and their (p, v, a): v and a by second-order finite differences."""
-    velocity = np.gradient(plan.rho, plan.t, axis=0, edge_order=2)
-    acceleration = np.gradient(velocity, plan.t, axis=0, edge_order=2)
-    velocity[0] = velocity[-1] = 0.0       # the path starts and ends at rest
-    acceleration[0] = acceleration[-1] = 0.0
-    last = len(plan.t) - 1
-    index = np.unique(np.append(np.arange(0, last, every), last))
-    return index, plan.rho[index], velocity[index], acceleration[index]
+def rates(rho: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity and acceleration of rows of a plan by second-order finite differences (numpy's
+    `gradient` on non-uniform samples, edge order 2, written out so that a row's value is the
+    same whatever window of rows it is computed in: exact in the rows two or more from an
+    end of the window that is not an end of the path)."""
+    def gradient(f: np.ndarray) -> np.ndarray:
+        dx = np.diff(t)[:, None]
+        out = np.empty_like(f)
+        dx1, dx2 = dx[:-1], dx[1:]
+        a = -(dx2) / (dx1 * (dx1 + dx2))
+        b = (dx2 - dx1) / (dx1 * dx2)
+        c = dx1 / (dx2 * (dx1 + dx2))
+        out[1:-1] = a * f[:-2] + b * f[1:-1] + c * f[2:]
+        dx1, dx2 = dx[0], dx[1]
+        out[0] = (-(2. * dx1 + dx2) / (dx1 * (dx1 + dx2)) * f[0] + (dx1 + dx2) / (dx1 * dx2) * f[1]
+                  - dx1 / (dx2 * (dx1 + dx2)) * f[2])
+        dx1, dx2 = dx[-2], dx[-1]
+        out[-1] = (dx2 / (dx1 * (dx1 + dx2)) * f[-3] - (dx2 + dx1) / (dx1 * dx2) * f[-2]
+                   + (2. * dx2 + dx1) / (dx2 * (dx1 + dx2)) * f[-1])
+        return out
+
+    velocity = gradient(rho)
+    return velocity, gradient(velocity)
+
+
+class Tracker:
+    """Follows a plan's waypoints (every `waypoint_interval`) window by window, with Ruckig's
+    state carried from each segment to the next, so that the rows of the stream come out the
+    same whether the plan is followed whole or in pieces."""
+
+    def __init__(self, machine: Machine, count: int):
+        self.machine = machine
+        self.follower = Follower(machine)
+        self.cycle = machine.motion.cycle_time
+        self.every = int(round(machine.motion.waypoint_interval / self.cycle))
+        self.count = count                       # the plan's samples
+        self.state: tuple | None = None          # (p, v, a) at the last row given
+
+    def waypoint(self, i: int) -> int:
+        """The first waypoint at or after sample i: every `every`-th sample, and the last."""
+        return min(-(-i // self.every) * self.every, self.count - 1)
+
+    def rows(self, plan: Plan, first: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p, v, a) at samples first .. stop - 1, stop - 1 a waypoint and `first` the sample after
+        the last row given (0 at the start); `plan` holds samples first - 2 .. stop + 1 (as far
+        as the path goes). `Stretched` if a segment cannot keep time (its `needed` is only a
+        floor: the caller knows the whole plan)."""
+        if stop - 1 != self.waypoint(stop - 1):
+            raise ValueError(f"sample {stop - 1} is not a waypoint")
+        velocity, acceleration = rates(plan.rho, plan.t)
+        if plan.first == 0:                                    # the path starts and ends at rest
+            velocity[0] = acceleration[0] = 0.0
+        if plan.first + len(plan.t) == self.count:
+            velocity[-1] = acceleration[-1] = 0.0
+        p, v, a = (np.empty((stop - first, 3)) for _ in range(3))
+        if first == 0:
+            row = -plan.first
+            self.state = (plan.rho[row].tolist(), velocity[row].tolist(), acceleration[row].tolist())
+            p[0], v[0], a[0] = self.state
+        start = first - 1 if first > 0 else 0
+        while start < stop - 1:
+            end = self.waypoint(start + 1)
+            row = end - plan.first
+            duration = (end - start) * self.cycle
+            at = plan.t[start - plan.first]
+            target = (plan.rho[row].tolist(), velocity[row].tolist(), acceleration[row].tolist())
+            try:
+                trajectory = self.follower.move(self.state, target, duration)
+            except RuckigError as exc:
+                raise Stretched(f"segment at t = {at:.4f} s: {exc}", 1.01) from None
+            if trajectory.duration > duration * (1 + 1e-9) + 1e-12:
+                raise Stretched(f"segment at t = {at:.4f} s stretched from {duration:.4f} to "
+                                f"{trajectory.duration:.4f} s", 1.01)
+            _keep_in_travel(trajectory, self.machine, at)
+            out = slice(start + 1 - first, end + 1 - first)
+            self.follower.sample(trajectory, self.cycle * np.arange(1, end - start + 1), p[out], v[out], a[out])
+            # the next segment starts from where this one really ended (Ruckig may land a few
+            # nanometres off its target; starting from the target would put a step in the stream)
+            self.state = tuple(trajectory.at_time(duration))
+            start = end
+        return p, v, a
 
 
 def follow(plan: Plan, machine: Machine) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(p, v, a) at every plan cycle following its waypoints; `Stretched` if a segment cannot keep time."""
-    follower = Follower(machine)
-    cycle = machine.motion.cycle_time
-    every = int(round(machine.motion.waypoint_interval / cycle))
-    index, wp, wv, wa = _waypoint_states(plan, every)
-    count = len(plan.t)
-    p = np.empty((count, 3))
-    v = np.empty((count, 3))
-    a = np.empty((count, 3))
-    p[0], v[0], a[0] = wp[0], wv[0], wa[0]
-    state = (wp[0].tolist(), wv[0].tolist(), wa[0].tolist())
-    for i in range(len(index) - 1):
-        first, last = index[i], index[i + 1]
-        duration = (last - first) * cycle
-        target = (wp[i + 1].tolist(), wv[i + 1].tolist(), wa[i + 1].tolist())
-        try:
-            trajectory = follower.move(state, target, duration)
-        except RuckigError as exc:
-            raise Stretched(f"segment at t = {plan.t[first]:.4f} s: {exc}",
-                            max(needed_time_scale(plan, machine), 1.01)) from None
-        if trajectory.duration > duration * (1 + 1e-9) + 1e-12:
-            raise Stretched(f"segment at t = {plan.t[first]:.4f} s stretched from {duration:.4f} to "
-                            f"{trajectory.duration:.4f} s", max(needed_time_scale(plan, machine), 1.01))
-        _keep_in_travel(trajectory, machine, plan.t[first])
-        follower.sample(trajectory, cycle * np.arange(1, last - first + 1),
-                        p[first + 1:last + 1], v[first + 1:last + 1], a[first + 1:last + 1])
-        # the next segment starts from where this one really ended (Ruckig may land a few
-        # nanometres off its target; starting from the target would put a step in the stream)
-        state = tuple(trajectory.at_time(duration))
-    return p, v, a
+    """(p, v, a) at every cycle of a whole plan; `Stretched` if a segment cannot keep time."""
+    try:
+        return Tracker(machine, len(plan.t)).rows(plan, 0, len(plan.t))
+    except Stretched as exc:
+        raise Stretched(str(exc), max(needed_time_scale(plan, machine), 1.01)) from None
 
 
 def _keep_in_travel(trajectory: Trajectory, machine: Machine, start: float) -> None:

@@ -63,59 +63,91 @@ def _scaling(machine: Machine) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             np.array([d.offset for d in drives]))
 
 
-def validate(setpoints: Setpoints, machine: Machine) -> StreamReport:
-    """Check the whole stream before anything moves; raise `SetpointError` at the first fault.
+class StreamValidator:
+    """Validates a stream piece by piece, in order, as `validate` does whole: the pairs (and
+    triples, quadruples) of rows across the seam between two pieces are checked like any
+    other, and a piece passes exactly when the same rows would pass in the whole stream.
 
-    Twice: the positions as computed, then the targets the drives will receive (encoded
-    to counts and decoded back). Every position inside the joint limits; every finite
-    difference (velocity, acceleration, jerk) inside its limit, the targets' with the
-    allowance that rounding to whole counts adds and no more (|n-th difference of the
-    rounding| <= 2^(n-1) counts); the tool (forward kinematics of the targets) within
-    `path_tolerance` of the plan along the path. Returns the figures and the targets.
+    Every position inside the joint limits; every finite difference (velocity, acceleration,
+    jerk) inside its limit, the targets' with the allowance that rounding to whole counts
+    adds and no more (|n-th difference of the rounding| <= 2^(n-1) counts); the tool
+    (forward kinematics of the targets) within `path_tolerance` of the plan along the path.
     """
-    p, dt = setpoints.position, setpoints.cycle_time
-    t = setpoints.t
-    names = [j.name for j in machine.joints]
 
-    def refuse(what: str, cycle: int, axis: int | None, value: float, limit: str) -> None:
-        where = f"t = {t[cycle]:.4f} s (cycle {cycle})" + (f", {names[axis]}" if axis is not None else "")
+    TAIL = 3                         # rows carried across a seam: the jerk's differences
+
+    def __init__(self, machine: Machine, cycle_time: float, assembly: int):
+        self.machine, self.dt, self.assembly = machine, cycle_time, assembly
+        self.names = [j.name for j in machine.joints]
+        # positions are inside the travel before their rates are judged: |p| is bounded by it
+        self.magnitude = max(1.0, float(np.abs(np.r_[machine.lower, machine.upper]).max()))
+        self.quantum = 1.0 / np.array([d.counts_per_meter for d in machine.drives])
+        self.tails = (np.empty((0, 3)), np.empty((0, 3)))
+        self.use = np.zeros((3, 3))                # peak |difference| / limit: order x axis
+        self.deviation = 0.0
+        self.low = np.full(3, np.inf)               # the targets' extremes, decoded (m)
+        self.high = np.full(3, -np.inf)
+        self.cycles = 0                             # rows validated
+
+    def add(self, position: np.ndarray, path_xy: np.ndarray) -> np.ndarray:
+        """Validate the next rows; `path_xy` is the plan's tool point of the last len(path_xy)
+        rows (those on the path). Returns their targets in counts; `SetpointError` at a fault."""
+        first = self.cycles
+        tail, sent_tail = self.tails
+        use = self._check(np.concatenate([tail, position]), first - len(tail), np.zeros(3), "")
+        targets = encode(self.machine, position)
+        sent = decode(self.machine, targets)
+        self._check(np.concatenate([sent_tail, sent]), first - len(tail), self.quantum, "encoded ")
+        if len(path_xy):
+            tool = kin.forward(self.machine.geometry, sent[len(sent) - len(path_xy):], self.assembly)
+            deviation = np.linalg.norm(tool - path_xy, axis=1)
+            tolerance = self.machine.motion.path_tolerance
+            if not np.all(np.isfinite(deviation)) or deviation.max() > tolerance:
+                row = int(np.argmax(np.where(np.isfinite(deviation), deviation, np.inf)))
+                self._refuse("path deviation", first + len(sent) - len(path_xy) + row, None, deviation[row] * 1e6,
+                             f"um exceeds path_tolerance {tolerance * 1e6:g} um")
+            self.deviation = max(self.deviation, float(deviation.max()))
+        self.use = np.maximum(self.use, use)
+        self.low, self.high = np.minimum(self.low, sent.min(axis=0)), np.maximum(self.high, sent.max(axis=0))
+        self.tails = (np.concatenate([tail, position])[-self.TAIL:], np.concatenate([sent_tail, sent])[-self.TAIL:])
+        self.cycles += len(position)
+        return targets
+
+    def _refuse(self, what: str, cycle: int, axis: int | None, value: float, limit: str) -> None:
+        where = f"t = {cycle * self.dt:.4f} s (cycle {cycle})" + (f", {self.names[axis]}" if axis is not None else "")
         raise SetpointError(f"setpoint stream refused at {where}: {what} {value:.6g} {limit}")
 
-    def check(position: np.ndarray, quantum: np.ndarray, what: str) -> np.ndarray:
-        """Limits of `position` (rates allowed `quantum` m of rounding per axis); the peak uses."""
+    def _check(self, position: np.ndarray, first: int, quantum: np.ndarray, what: str) -> np.ndarray:
+        """Limits of rows `first`.. (rates allowed `quantum` m of rounding per axis); the peak uses."""
+        machine, dt = self.machine, self.dt
         if not np.all(np.isfinite(position)):
-            refuse(f"{what}position", int(np.argmax(~np.all(np.isfinite(position), axis=1))), None,
-                   float("nan"), "is not a number")
+            self._refuse(f"{what}position", first + int(np.argmax(~np.all(np.isfinite(position), axis=1))), None,
+                         float("nan"), "is not a number")
         for axis, joint in enumerate(machine.joints):
             outside = (position[:, axis] < joint.min) | (position[:, axis] > joint.max)
             if outside.any():
-                cycle = int(np.argmax(outside))
-                refuse(f"{what}position", cycle, axis, position[cycle, axis],
-                       f"m is outside {joint.min:g}..{joint.max:g} m")
+                row = int(np.argmax(outside))
+                self._refuse(f"{what}position", first + row, axis, position[row, axis],
+                             f"m is outside {joint.min:g}..{joint.max:g} m")
         use = np.zeros((3, 3))
         for order, (name, unit) in enumerate(zip(ORDERS, UNITS), start=1):
             limits = machine.limits[order - 1]
             diff = np.abs(differences(position, dt, order))
-            rounding = 2 ** order * 4 * np.finfo(float).eps * max(1.0, float(np.abs(position).max())) / dt ** order
+            rounding = 2 ** order * 4 * np.finfo(float).eps * self.magnitude / dt ** order
             allowed = limits * (1 + LIMIT_SLACK) + rounding + 2 ** (order - 1) * quantum / dt ** order
             over = diff > allowed
             if over.any():
-                cycle, axis = np.unravel_index(int(np.argmax(over)), over.shape)
-                refuse(f"{what}{name}", int(cycle) + order, int(axis), diff[cycle, axis],
-                       f"{unit} exceeds {limits[axis]:g} {unit}")
+                row, axis = np.unravel_index(int(np.argmax(over)), over.shape)
+                self._refuse(f"{what}{name}", first + int(row) + order, int(axis), diff[row, axis],
+                             f"{unit} exceeds {limits[axis]:g} {unit}")
             if len(diff):
                 use[order - 1] = diff.max(axis=0) / limits
         return use
 
-    use = check(p, np.zeros(3), "")
-    targets = encode(machine, p)
-    sent = decode(machine, targets)
-    check(sent, 1.0 / np.array([d.counts_per_meter for d in machine.drives]), "encoded ")
-    plan = setpoints.plan
-    tool = kin.forward(machine.geometry, sent[setpoints.path_start:], plan.assembly)
-    deviation = np.linalg.norm(tool - plan.xy, axis=1)
-    if not np.all(np.isfinite(deviation)) or deviation.max() > machine.motion.path_tolerance:
-        cycle = int(np.argmax(np.where(np.isfinite(deviation), deviation, np.inf)))
-        refuse("path deviation", setpoints.path_start + cycle, None, deviation[cycle] * 1e6,
-               f"um exceeds path_tolerance {machine.motion.path_tolerance * 1e6:g} um")
-    return StreamReport(use[0], use[1], use[2], float(deviation.max()), targets)
+
+def validate(setpoints: Setpoints, machine: Machine) -> StreamReport:
+    """Check the whole stream before anything moves (`StreamValidator`, in one piece); raise
+    `SetpointError` at the first fault. Returns the figures and the targets."""
+    validator = StreamValidator(machine, setpoints.cycle_time, setpoints.plan.assembly)
+    targets = validator.add(setpoints.position, setpoints.plan.xy)
+    return StreamReport(*validator.use, validator.deviation, targets)
