@@ -27,6 +27,7 @@ from orthoglide.plan.objective import KAPPA, cost
 GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 WINDOW_KNOTS = 256          # `global`'s receding window: about 23 s of path on the shipped machine
 OVERLAP_KNOTS = 96          # knots of each window that the next one plans again
+COST_BLOCK = 16             # knots whose costs are evaluated together
 EDGE_BISECTIONS = 30        # a grid cell of 32 mm halved 30 times: 3e-11 m
 
 
@@ -333,8 +334,12 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
         """Cost at knots first..last of value grid[i] + e*grid_step/6: shape (last - first + 1, n, 2a+1)."""
         xy = xy_at(dt * np.arange(first, last + 1))
         values = grid[None, :, None] + e_values[None, None, :] * grid_step / 6
-        return admissible_cost(machine, xy[:, None, None, :],
-                               np.broadcast_to(values, (len(xy), n, 2 * a + 1)), objective)[0]
+        cost = np.empty((len(xy), n, 2 * a + 1))
+        for k in range(0, len(xy), COST_BLOCK):       # the kinematics' temporaries a few knots at a time
+            block = xy[k:k + COST_BLOCK]
+            cost[k:k + COST_BLOCK] = admissible_cost(machine, block[:, None, None, :],
+                                                     np.broadcast_to(values, (len(block), n, 2 * a + 1)), objective)[0]
+        return cost
 
     def solve(cost, first: int, last: int, state: tuple[int, int], combine, allowed: float):
         """Forward DP from `state` (i_first, d_first) through knots first..last, at rest at the end

@@ -1,0 +1,115 @@
+#!/usr/bin/env python3
+"""Benchmark: `check` of long jobs, wall time and peak resident memory, each in its own process.
+
+Circle jobs (the paper's circle, turned again and again) of 10 s, 10 min, 30 min, 1 h and 8 h
+at the 1 ms cycle with `optimal` and `global`, and a G-code program of 200,000 lines (a
+polygon of 1 mm sides around the same circle, lines that the look-ahead can neither merge
+nor blend away). Each case runs `orthoglide check` in a subprocess of its own and reads its
+peak resident set (ru_maxrss of the child); the 10 s job is the baseline in the same run.
+The goals (issue 13): under 300 MB at every length, the 1 h job checked in under 20 s, the
+200,000 lines in under 30 s. Prints what it measures, also where it falls short, and a
+case the limits on input refuse as refused. Asserts nothing.
+Usage: tools/bench_long.py [--lengths 10s,10min,1h,8h] [--strategies optimal,global] [--gcode-lines N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from orthoglide.data import shipped
+
+LENGTHS = {"10s": 10.0, "10min": 600.0, "30min": 1800.0, "1h": 3600.0, "8h": 8 * 3600.0}
+TURN_SECONDS = 10.0           # the paper's circle: one turn in 10 s
+MAX_TURNS = 100               # a circle entry turns at most this many times
+GOALS = {"memory MB": 300.0, "1h s": 20.0, "gcode s": 30.0}
+
+
+def circle_job(directory: Path, seconds: float, strategy: str) -> Path:
+    """The paper's circle for `seconds`, as entries of at most MAX_TURNS turns each."""
+    turns = seconds / TURN_SECONDS
+    entries = []
+    while turns > 1e-9:
+        n = min(turns, MAX_TURNS)
+        entries.append(f"  - circle: {{centre: [0.1, 0.55], diameter: 0.8, turns: {n:g}, "
+                       f"duration: {n * TURN_SECONDS:g}}}")
+        turns -= n
+    path = directory / f"circle-{seconds:g}-{strategy}.yaml"
+    path.write_text(f"machine: {shipped('machine.yaml')}\nstrategy: {strategy}\npath:\n" + "\n".join(entries) + "\n")
+    return path
+
+
+def gcode_job(directory: Path, lines: int) -> Path:
+    """A polygon of 1 mm sides around the paper's circle, `lines` G1 moves in all, at 0.1 m/s."""
+    radius, centre = 400.0, (100.0, 550.0)
+    sides = int(2 * math.pi * radius)                          # 1 mm each
+    body = ["%", "G17 G21 G90", f"G0 X{centre[0] + radius:.4f} Y{centre[1]:.4f}", "F15000"]
+    for i in range(1, lines + 1):
+        angle = 2 * math.pi * i / sides
+        body.append(f"G1 X{centre[0] + radius * math.cos(angle):.4f} Y{centre[1] + radius * math.sin(angle):.4f}")
+    body.append("%")
+    program = directory / "long.ngc"
+    program.write_text("\n".join(body) + "\n")
+    job = directory / "long-gcode.yaml"
+    job.write_text(f"machine: {shipped('machine.yaml')}\nstrategy: optimal\ngcode: {{file: {program.name}}}\n")
+    return job
+
+
+def measure(job: Path) -> tuple[float, float, int, str]:
+    """(wall s, peak resident MB, exit status, last line) of `orthoglide check JOB` in a child
+    (the only child of this process: ru_maxrss of the children is its peak)."""
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "orthoglide", "check", str(job)], capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss    # KiB
+    out = (done.stdout + done.stderr).strip().splitlines()
+    last = out[-1] if out else ""
+    if done.returncode != 0:
+        last = next((line.strip() for line in out if "error" in line or line.strip().startswith("- ")), last)
+    return wall, peak / 1024.0, done.returncode, last
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--lengths", default="10s,10min,1h,8h", help=f"of {', '.join(LENGTHS)}")
+    parser.add_argument("--strategies", default="optimal,global")
+    parser.add_argument("--gcode-lines", type=int, default=200_000, help="0: no G-code case")
+    args = parser.parse_args(argv)
+    lengths = [name for name in args.lengths.split(",") if name]
+    unknown = [name for name in lengths if name not in LENGTHS]
+    if unknown:
+        parser.error(f"unknown lengths {unknown}; choose from {', '.join(LENGTHS)}")
+    with tempfile.TemporaryDirectory() as tmp:
+        directory = Path(tmp)
+        cases = [(f"circle {name} {strategy}", circle_job(directory, LENGTHS[name], strategy))
+                 for name in lengths for strategy in args.strategies.split(",")]
+        if args.gcode_lines:
+            cases.append((f"G-code {args.gcode_lines} lines", gcode_job(directory, args.gcode_lines)))
+        print(f"{'case':<28} {'check s':>9} {'peak MB':>9}  outcome")
+        for name, job in cases:
+            # ru_maxrss of the children is the largest child's so far: each case under a parent of its own
+            done = subprocess.run([sys.executable, __file__, "--one", str(job)], capture_output=True, text=True)
+            wall, peak, status, last = done.stdout.strip().split("\t")
+            print(f"{name:<28} {float(wall):9.2f} {float(peak):9.1f}  {'OK' if status == '0' else 'refused'}: "
+                  f"{last[:110]}", flush=True)
+    print(f"goals: peak < {GOALS['memory MB']:g} MB at every length, 1 h checked in < {GOALS['1h s']:g} s, "
+          f"200,000 G-code lines in < {GOALS['gcode s']:g} s")
+    return 0
+
+
+def one(job: str) -> int:
+    wall, peak, status, last = measure(Path(job))
+    print(f"{wall:.3f}\t{peak:.1f}\t{status}\t{last}")
+    return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--one":
+        sys.exit(one(sys.argv[2]))
+    sys.exit(main())
