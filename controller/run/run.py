@@ -108,7 +108,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     report = check_job(job, machine.home)                         # 1: before any bus is opened
     if not report.ok:
         raise RunRefused("; ".join(report.problems))
-    plan = report.plan
+    first = report.check
     log_dir = Path(log_dir)
     arguments = bus_arguments(machine, interface, channel)
     summary = {"job": str(Path(job.file).resolve()), "machine": str(Path(machine.file).resolve()),
@@ -121,7 +121,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         runlog = RunLog(log_dir, shared.records, on_failure=requests)   # a log that cannot be written stops the job
         runlog.capture(shared.frames, channel)
         stack.callback(lambda: runlog.close(summary))
-        start = machine.home if machine.home is not None else plan.rho[0]
+        start = machine.home if machine.home is not None else first.first_pose
         if interface == "virtual" and simulated is None:
             drives = SimulatedDrives(interface, channel, [d.node_id for d in machine.drives],
                                      positions=home_counts_of(machine, start), eds=[d.eds for d in machine.drives])
@@ -150,7 +150,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         counts = said[0]
         pose = decode(machine, counts[None])[0]
         summary["start_pose"] = pose
-        report = check_job(job, pose, plan)                       # 3: from where the drives are
+        report = check_job(job, pose, keep_stream=True)           # 3: from where the drives are (held whole, for now)
         if not report.ok or np.any(report.validation.targets[0] != counts):
             problems = report.problems or [f"first targets {report.validation.targets[0].tolist()} differ from "
                                            f"the drives' positions {counts.tolist()}"]
