@@ -24,7 +24,7 @@ from typing import Final
 import can
 import numpy as np
 
-from .pdo import PdoLayout, shipped_layouts
+from .pdo import shipped_layouts
 
 # ---------------------------------------------------------------- COB-IDs (CiA 301 pre-defined set)
 NMT: Final = 0x000

@@ -12,6 +12,7 @@ import pytest
 from orthoglide.cli.main import main
 from orthoglide.config.job import load_job
 from orthoglide.run.run import RunFailed, home_counts_of, run_job
+from orthoglide.run.checks import check_job
 from orthoglide.stream.stop import controlled_stop
 from orthoglide.stream.validate import decode, encode
 from orthoglide.drivers.sim_drive import SimulatedDrives
@@ -134,9 +135,11 @@ def test_ctrl_c_mid_run_ends_in_a_controlled_stop_within_the_limits(short_job, t
     cpm = np.array([d.counts_per_meter for d in machine.drives])
     position = decode(machine, sent)
     stop = result.loop.stop_cycle
-    assert 100 < stop < len(result.stream.position) - 100
+    start = json.loads((tmp_path / "summary.json").read_text())["start_pose"]
+    stream = check_job(short_job, np.array(start), keep_stream=True).stream     # as validated, and sent
+    assert 100 < stop < len(stream.position) - 100
     # the targets before the stop are the validated stream; after it, a ramp to rest
-    expected = encode(machine, result.stream.position[:stop])
+    expected = encode(machine, stream.position[:stop])
     np.testing.assert_array_equal(sent[:stop], expected)
     dt = machine.motion.cycle_time
     for order, limit in ((1, machine.max_velocity), (2, machine.max_acceleration), (3, machine.max_jerk)):
@@ -145,8 +148,8 @@ def test_ctrl_c_mid_run_ends_in_a_controlled_stop_within_the_limits(short_job, t
         slack = 2 ** order * 0.5 / cpm / dt ** order
         assert np.all(diff <= limit * (1 + 1e-6) + slack), order
     np.testing.assert_array_equal(sent[-1], sent[-2])                 # at rest at the end
-    ramp = controlled_stop(machine, result.stream.position[stop - 1], result.stream.velocity[stop - 1],
-                           result.stream.acceleration[stop - 1])
+    ramp = controlled_stop(machine, stream.position[stop - 1], stream.velocity[stop - 1],
+                           stream.acceleration[stop - 1])
     np.testing.assert_array_equal(sent[stop:stop + len(ramp)], encode(machine, ramp))
 
 

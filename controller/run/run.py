@@ -37,7 +37,8 @@ from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
 from orthoglide.drivers.busload import BusLoadError
 from orthoglide.drivers.sim_drive import SimulatedDrives, SimulatedDrivesProcess
-from orthoglide.run.checks import bus_load, bus_load_fact, check_job, tool_event_cycles
+from orthoglide.run.checks import StreamCheck, bus_load, bus_load_fact, check_job, tool_event_cycles
+from orthoglide.run.producer import Producer, ProducerError
 from orthoglide.servo.commands import COMMAND, Command, CommandSlot
 from orthoglide.servo.feed import SETPOINT
 from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome
@@ -45,8 +46,6 @@ from orthoglide.servo.process import ServoProcess, ServoSpec, ServoThread, drive
 from orthoglide.servo.runlog import CAPTURE_FRAMES, FRAME, RunLog
 from orthoglide.servo.shared import Ring, Slot
 from orthoglide.servo.state import CycleRecords, Watch
-from orthoglide.stream import setpoints as sp
-from orthoglide.stream.stop import held
 from orthoglide.stream.validate import decode, encode
 
 log = logging.getLogger(__name__)
@@ -59,8 +58,7 @@ CROSS_PROCESS = frozenset(can.interfaces.BACKENDS) - {"virtual"}
 
 PROGRESS_PERIOD = 0.25        # s between two calls of the progress callback
 STATE_RING_SECONDS = 10.0     # of cycles the state ring holds: how far the run log's writer may lag
-SETPOINT_RING_SECONDS = 2.0   # of cycles the producer keeps ahead of the loop
-PRODUCER_PERIOD = 0.05        # s between two refills of the setpoint ring
+SETPOINT_RING_SECONDS = 5.0   # of cycles the producer keeps ahead of the loop (a chunk takes < 1 s to make)
 RECEIVE_POLL = 0.005          # s: how often the main thread forwards requests while it waits
 FINISH_TIMEOUT = 10.0         # s the servo side has to end after the run before it is killed
 LATE_THRESHOLD = 0.1          # of a cycle: a release later than this is late (as the cycle clock counts)
@@ -77,7 +75,7 @@ class RunFailed(Exception):
 @dataclass(frozen=True)
 class RunResult:
     loop: LoopResult
-    stream: sp.Setpoints
+    check: StreamCheck          # what was validated and sent (the rows are in setpoints.csv)
     log_dir: Path
     stop_signal: int | None = None      # the signal that asked for the stop, if one did
 
@@ -150,18 +148,24 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         counts = said[0]
         pose = decode(machine, counts[None])[0]
         summary["start_pose"] = pose
-        report = check_job(job, pose, keep_stream=True)           # 3: from where the drives are (held whole, for now)
-        if not report.ok or np.any(report.validation.targets[0] != counts):
-            problems = report.problems or [f"first targets {report.validation.targets[0].tolist()} differ from "
+        report = check_job(job, pose)                             # 3: from where the drives are
+        if not report.ok or np.any(report.check.first_targets != counts):
+            problems = report.problems or [f"first targets {report.check.first_targets.tolist()} differ from "
                                            f"the drives' positions {counts.tolist()}"]
             summary.update(reason=f"refused from the drives' positions: {'; '.join(problems)}")
             servo.conn.send(("refuse",))
             raise RunRefused(f"from the drives' positions: {'; '.join(problems)}")
-        stream, targets = report.stream, report.validation.targets
-        runlog.write_setpoints(stream.t, stream.position, targets)
-        summary["tool_events"] = _tool_events(stream)             # logged only: no outputs are wired yet
+        check = report.check
+        runlog.open_setpoints()
+        summary["tool_events"] = _tool_events(check)              # logged only: no outputs are wired yet
         runlog.start()                                            # feedback flushed as it comes
-        producer = stack.enter_context(Producer(shared.setpoints, stream, held(targets)))
+        producer = Producer(shared.setpoints, job, pose, check, runlog.write_setpoints, requests)
+        try:
+            stack.enter_context(producer)                         # the ring filled before the loop starts
+        except ProducerError as exc:
+            summary.update(reason=str(exc))
+            servo.conn.send(("refuse",))
+            raise RunRefused(str(exc)) from None
         servo.conn.send(("go", producer.total))                   # 4: the servo enables and streams
         with _signals(requests), _reporting(progress, shared.records, producer.total, machine):
             kind, *said = _receive(servo, requests)
@@ -171,13 +175,13 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         if runlog.failure is not None:                            # stopped by the log's failure: a fault
             result = dataclasses.replace(result, outcome=Outcome.FAULT)
         summary.update(outcome=result.outcome.value, reason=result.reason, cycles=result.cycles,
-                       stop_cycle=result.stop_cycle, path_start_cycle=stream.path_start,
-                       stream_cycles=len(stream.position), time_scale=stream.time_scale,
+                       stop_cycle=result.stop_cycle, path_start_cycle=check.path_start,
+                       stream_cycles=check.cycles, time_scale=check.time_scale,
                        worst_following_error_m=result.worst_following_error, timing=result.timing,
                        faults=faults, send_retries=retries)
     if result.outcome is Outcome.FAULT:
         raise RunFailed(result.reason)
-    return RunResult(result, stream, log_dir, requests.signal)
+    return RunResult(result, check, log_dir, requests.signal)
 
 
 def _failed(summary: dict, kind: str, said: list) -> None:
@@ -238,52 +242,6 @@ def _rescue(machine: Machine, arguments: dict) -> None:
         bus.shutdown()
 
 
-class Producer:
-    """Fills the setpoint ring ahead of the servo loop from the validated stream, in a thread of its own.
-
-    Rows are (targets, position, velocity, acceleration) of each cycle; the ring is
-    filled before the loop starts, then kept full as the loop consumes it.
-    """
-
-    def __init__(self, ring: Ring, stream: sp.Setpoints, targets: np.ndarray):
-        self.ring = ring
-        self.targets = targets
-        self.stream = stream
-        self.total = len(targets)
-        self.written = 0
-        self._done = threading.Event()
-        self._thread = threading.Thread(target=self._fill_forever, name="producer", daemon=True)
-
-    def __enter__(self) -> Producer:
-        self.fill()
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._done.set()
-        self._thread.join()
-
-    def fill(self) -> None:
-        """Write as many rows as the ring has room for."""
-        room = min(self.ring.room(), self.total - self.written)
-        if room <= 0:
-            return
-        rows = np.zeros(room, self.ring.dtype)
-        k = np.arange(self.written, self.written + room)
-        last = len(self.stream.position) - 1
-        state = np.minimum(k, last)                   # the final hold is the stream's last row, at rest
-        rows["targets"] = self.targets[k]
-        rows["position"] = self.stream.position[state]
-        rows["velocity"] = np.where((k > last)[:, None], 0.0, self.stream.velocity[state])
-        rows["acceleration"] = np.where((k > last)[:, None], 0.0, self.stream.acceleration[state])
-        self.ring.write(rows)
-        self.written += room
-
-    def _fill_forever(self) -> None:
-        while self.written < self.total and not self._done.wait(PRODUCER_PERIOD):
-            self.fill()
-
-
 class _Shared:
     """The run's shared memory, created before the servo side starts and freed after it ended."""
 
@@ -334,10 +292,10 @@ class _Requests:
                 self.commands.send(Command.ABORT, f"{reason} again during the controlled stop ({self.first})")
 
 
-def _tool_events(stream: sp.Setpoints) -> list[dict]:
+def _tool_events(check: StreamCheck) -> list[dict]:
     """The job's tool events at their cycles, for the summary and events.log."""
     events = []
-    for cycle, at, event in tool_event_cycles(stream):
+    for cycle, at, event in tool_event_cycles(check):
         log.info("tool event at cycle %d (t = %.3f s): %s%s", cycle, at, event.kind,
                  "" if event.value is None else f" {event.value:g}")
         events.append({"cycle": cycle, "t": at, "kind": event.kind, "value": event.value, "line": event.line})

@@ -36,7 +36,7 @@ from orthoglide.drivers.drive import DriveError, DriveGroup
 from orthoglide.servo.clock import realtime_restore, realtime_setup
 from orthoglide.servo.commands import COMMAND, CommandSlot
 from orthoglide.servo.feed import SETPOINT, SetpointFeed
-from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome, ServoLoop, StopRequest
+from orthoglide.servo.loop import AxisChecks, ServoLoop, StopRequest
 from orthoglide.servo.runlog import FRAME, CapturedBus
 from orthoglide.servo.shared import Ring, Slot
 from orthoglide.servo.state import CycleRecords

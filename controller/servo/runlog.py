@@ -209,21 +209,33 @@ class RunLog:
         if logging.getLogger().level > logging.INFO:
             logging.getLogger().setLevel(logging.INFO)
         self._capture: tuple[FrameReader, BusCapture] | None = None
+        self._setpoints = None
 
     def capture(self, frames: Ring, channel: str | int) -> None:
         """bus.log (of `channel`) from the frame ring that the controller's `CapturedBus` fills."""
         self._capture = (FrameReader(frames), BusCapture(self.directory / "bus.log", str(channel), self._fail))
 
-    def write_setpoints(self, t: np.ndarray, position: np.ndarray, counts: np.ndarray) -> None:
+    def open_setpoints(self) -> None:
         """setpoints.csv, before the run starts; `RunLogError` (the run must not start) if it cannot be."""
         try:
-            with open(self.directory / "setpoints.csv", "w") as f:
-                f.write("t,rho1,rho2,rho3,counts1,counts2,counts3\n")
-                np.savetxt(f, np.column_stack([t, position, counts]), delimiter=",",
-                           fmt=["%.6f"] + ["%.12g"] * 3 + ["%d"] * 3)
+            self._setpoints = open(self.directory / "setpoints.csv", "w")
+            self._setpoints.write("t,rho1,rho2,rho3,counts1,counts2,counts3\n")
+            self._setpoints.flush()
         except OSError as exc:
             self._fail(f"setpoints.csv: {exc.strerror or exc}")
             raise RunLogError(f"{self.directory}: {self.failure}") from None
+
+    def write_setpoints(self, t: np.ndarray, position: np.ndarray, counts: np.ndarray) -> None:
+        """Rows of the validated stream, as the producer makes them; a failure stops the job."""
+        if self._setpoints is None:
+            return
+        try:
+            np.savetxt(self._setpoints, np.column_stack([t, position, counts]), delimiter=",",
+                       fmt=["%.6f"] + ["%.12g"] * 3 + ["%d"] * 3)
+            self._setpoints.flush()
+        except OSError as exc:
+            self._setpoints = None
+            self._fail(f"setpoints.csv: {exc.strerror or exc}")
 
     def start(self) -> None:
         self._writer.start()
@@ -272,10 +284,12 @@ class RunLog:
                 self._drain()
             except OSError as exc:
                 self._fail(f"feedback.csv: {exc.strerror or exc}")
-        try:
-            self._feedback.close()
-        except OSError as exc:
-            self._fail(f"feedback.csv: {exc.strerror or exc}")
+        for name, file in (("feedback.csv", self._feedback), ("setpoints.csv", self._setpoints)):
+            try:
+                if file is not None:
+                    file.close()
+            except OSError as exc:
+                self._fail(f"{name}: {exc.strerror or exc}")
         if self._capture is not None:
             self._drain_capture()
             try:
