@@ -108,6 +108,8 @@ class Motion:
     max_path_jerk: float
     blend_tolerance: float = 20e-6      # m: G64 P (and Q) where a program gives none
     engage_z: float = 0.0               # m: a program's Z at or below this is the tool cutting
+    rate_reserve: float = 0.2           # of the joints' acceleration and jerk, kept for hold and override ramps
+    max_override: float = 1.5           # the feed override's ceiling (the job's own limits may lower it)
 
     @property
     def blend(self) -> Blend:
@@ -388,6 +390,8 @@ def _motion(root: Section) -> Motion:
         motion.number("max_path_jerk", 50.0, above=0.0, unit="m/s^3"),
         motion.number("blend_tolerance", 20e-6, min=0.0, max=0.01, unit="m"),
         motion.number("engage_z", 0.0, min=-1.0, max=1.0, unit="m"),
+        motion.number("rate_reserve", 0.2, above=0.0, max=0.9),
+        motion.number("max_override", 1.5, min=1.0, max=10.0),
     )
     motion.done()
     return result

@@ -25,6 +25,7 @@ from orthoglide.model import kinematics as kin
 from orthoglide.model.path import ToolEvent
 from orthoglide.plan.planner import Plan, PlanError, dynamic_problems, plan_job
 from orthoglide.stream import setpoints as sp
+from orthoglide.stream.rate import RateLimits, ramp_duration, rate_limits, reserved, stream_peaks
 from orthoglide.stream.validate import StreamReport, decode, validate
 
 log = logging.getLogger(__name__)
@@ -39,6 +40,7 @@ class PreflightReport:
     plan: Plan | None = None
     stream: sp.Setpoints | None = None
     validation: StreamReport | None = None      # with the targets, in counts, exactly as they will be sent
+    rate: RateLimits | None = None              # what hold, resume and override may do on this stream
 
     @property
     def ok(self) -> bool:
@@ -53,9 +55,11 @@ def slowed_stream(job: Job, start_pose: np.ndarray | None, plan: Plan) -> sp.Set
 
     The setpoint stage never re-plans; this is where the job's owner does, up to
     `MAX_TIME_SCALE` times slower than the job's own feeds, beyond which it is refused.
+    The stream is generated within `rate.reserved` limits: the rest is the rate ramps'.
     """
+    machine = reserved(job.machine)
     planned_duration = float(plan.t[-1])
-    scale, needed = 1.0, sp.needed_time_scale(plan, job.machine)
+    scale, needed = 1.0, sp.needed_time_scale(plan, machine)
     while True:
         if needed > 1.0 + 1e-12:
             scale *= needed * 1.02
@@ -68,7 +72,7 @@ def slowed_stream(job: Job, start_pose: np.ndarray | None, plan: Plan) -> sp.Set
             log.info("slowing the job down: time scale %.4f", scale)
             plan = plan_job(job, plan.strategy, time_scale=scale)
         try:
-            return sp.generate(plan, job.machine, start_pose, time_scale=scale, planned_duration=planned_duration)
+            return sp.generate(plan, machine, start_pose, time_scale=scale, planned_duration=planned_duration)
         except sp.Stretched as exc:
             log.info("%s", exc)
             needed = exc.needed
@@ -119,11 +123,17 @@ def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None)
         try:
             stream = slowed_stream(job, start_pose, plan)
             validation = validate(stream, machine)
-        except (sp.SetpointError, PlanError) as exc:
+            rate = rate_limits(stream_peaks(stream.position, machine.motion.cycle_time), machine)
+        except (sp.SetpointError, PlanError, ValueError) as exc:
             report.problems.append(str(exc))
         else:
-            report.stream, report.validation = stream, validation
+            report.stream, report.validation, report.rate = stream, validation, rate
             _stream_facts(report, job, stream, validation)
+            report.add("override", f"largest safe {rate.safe_override * 100:.0f} % (set by {rate.limiting}); "
+                                   f"ceiling {rate.ceiling * 100:.0f} % (motion.max_override "
+                                   f"{machine.motion.max_override * 100:g} %, within the rate reserve "
+                                   f"{machine.motion.rate_reserve * 100:g} %); a hold from 100 % takes "
+                                   f"{ramp_duration(rate.ceiling, rate.slope, rate.curvature):.3f} s at most")
     for drive in machine.drives:
         try:
             csp_configuration(drive.node_id, machine.motion.cycle_time, machine.bus.heartbeat_period,

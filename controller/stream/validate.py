@@ -63,6 +63,44 @@ def _scaling(machine: Machine) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             np.array([d.offset for d in drives]))
 
 
+def check_limits(position: np.ndarray, quantum: np.ndarray, machine: Machine, dt: float, refuse, what: str = "") -> np.ndarray:
+    """Travel and rate limits of `position` (N, 3) m, rates allowed `quantum` m of rounding per axis;
+    `refuse(what, cycle, axis, value, limit)` raises at the first fault. The peak uses (3, 3)."""
+    if not np.all(np.isfinite(position)):
+        refuse(f"{what}position", int(np.argmax(~np.all(np.isfinite(position), axis=1))), None,
+               float("nan"), "is not a number")
+    for axis, joint in enumerate(machine.joints):
+        outside = (position[:, axis] < joint.min) | (position[:, axis] > joint.max)
+        if outside.any():
+            cycle = int(np.argmax(outside))
+            refuse(f"{what}position", cycle, axis, position[cycle, axis],
+                   f"m is outside {joint.min:g}..{joint.max:g} m")
+    use = np.zeros((3, 3))
+    for order, (name, unit) in enumerate(zip(ORDERS, UNITS), start=1):
+        limits = machine.limits[order - 1]
+        diff = np.abs(differences(position, dt, order))
+        rounding = 2 ** order * 4 * np.finfo(float).eps * max(1.0, float(np.abs(position).max())) / dt ** order
+        allowed = limits * (1 + LIMIT_SLACK) + rounding + 2 ** (order - 1) * quantum / dt ** order
+        over = diff > allowed
+        if over.any():
+            cycle, axis = np.unravel_index(int(np.argmax(over)), over.shape)
+            refuse(f"{what}{name}", int(cycle) + order, int(axis), diff[cycle, axis],
+                   f"{unit} exceeds {limits[axis]:g} {unit}")
+        if len(diff):
+            use[order - 1] = diff.max(axis=0) / limits
+    return use
+
+
+def count_quantum(machine: Machine) -> np.ndarray:
+    """(3,) m: one count of each drive, the rounding the encoded targets' rates are allowed."""
+    return 1.0 / np.array([d.counts_per_meter for d in machine.drives])
+
+
+def path_deviation(machine: Machine, sent: np.ndarray, planned_xy: np.ndarray, assembly) -> np.ndarray:
+    """Distance (m) of the tool, by forward kinematics of the sent joint positions, from the planned points."""
+    return np.linalg.norm(kin.forward(machine.geometry, sent, assembly) - planned_xy, axis=1)
+
+
 def validate(setpoints: Setpoints, machine: Machine) -> StreamReport:
     """Check the whole stream before anything moves; raise `SetpointError` at the first fault.
 
@@ -82,38 +120,14 @@ def validate(setpoints: Setpoints, machine: Machine) -> StreamReport:
         raise SetpointError(f"setpoint stream refused at {where}: {what} {value:.6g} {limit}")
 
     def check(position: np.ndarray, quantum: np.ndarray, what: str) -> np.ndarray:
-        """Limits of `position` (rates allowed `quantum` m of rounding per axis); the peak uses."""
-        if not np.all(np.isfinite(position)):
-            refuse(f"{what}position", int(np.argmax(~np.all(np.isfinite(position), axis=1))), None,
-                   float("nan"), "is not a number")
-        for axis, joint in enumerate(machine.joints):
-            outside = (position[:, axis] < joint.min) | (position[:, axis] > joint.max)
-            if outside.any():
-                cycle = int(np.argmax(outside))
-                refuse(f"{what}position", cycle, axis, position[cycle, axis],
-                       f"m is outside {joint.min:g}..{joint.max:g} m")
-        use = np.zeros((3, 3))
-        for order, (name, unit) in enumerate(zip(ORDERS, UNITS), start=1):
-            limits = machine.limits[order - 1]
-            diff = np.abs(differences(position, dt, order))
-            rounding = 2 ** order * 4 * np.finfo(float).eps * max(1.0, float(np.abs(position).max())) / dt ** order
-            allowed = limits * (1 + LIMIT_SLACK) + rounding + 2 ** (order - 1) * quantum / dt ** order
-            over = diff > allowed
-            if over.any():
-                cycle, axis = np.unravel_index(int(np.argmax(over)), over.shape)
-                refuse(f"{what}{name}", int(cycle) + order, int(axis), diff[cycle, axis],
-                       f"{unit} exceeds {limits[axis]:g} {unit}")
-            if len(diff):
-                use[order - 1] = diff.max(axis=0) / limits
-        return use
+        return check_limits(position, quantum, machine, dt, refuse, what)
 
     use = check(p, np.zeros(3), "")
     targets = encode(machine, p)
     sent = decode(machine, targets)
-    check(sent, 1.0 / np.array([d.counts_per_meter for d in machine.drives]), "encoded ")
+    check(sent, count_quantum(machine), "encoded ")
     plan = setpoints.plan
-    tool = kin.forward(machine.geometry, sent[setpoints.path_start:], plan.assembly)
-    deviation = np.linalg.norm(tool - plan.xy, axis=1)
+    deviation = path_deviation(machine, sent[setpoints.path_start:], plan.xy, plan.assembly)
     if not np.all(np.isfinite(deviation)) or deviation.max() > machine.motion.path_tolerance:
         cycle = int(np.argmax(np.where(np.isfinite(deviation), deviation, np.inf)))
         refuse("path deviation", setpoints.path_start + cycle, None, deviation[cycle] * 1e6,
