@@ -45,5 +45,7 @@ motion:
   blend_tolerance: 20.0e-6            # m, how far a blended corner may leave the programmed path
                                       # (G64 P and Q where the program gives none; 0: exact stops)
   engage_z: 0.0                       # m, a program's Z at or below this is the tool cutting
+  rate_reserve: 0.2                   # of the joints' acceleration and jerk, kept for hold/override ramps
+  max_override: 1.5                   # feed override ceiling (the job's own limits may lower it)
 
 home: [0.0, 0.75, 0.75]               # rho1, rho2, rho3 (m): the rest pose; jobs start with a move from it

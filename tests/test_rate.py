@@ -38,7 +38,7 @@ def gcode():
 def wide_reserve(tmp_path_factory):
     """The paper job on a machine that keeps 60 % of acceleration and jerk for the rate: 120 % fits."""
     directory = tmp_path_factory.mktemp("reserve")
-    (directory / "machine.yaml").write_text(machine_text(**{"engage_z:": "engage_z: 0.0\n  rate_reserve: 0.6"}))
+    (directory / "machine.yaml").write_text(machine_text(**{"rate_reserve:": "rate_reserve: 0.6"}))
     (directory / "job.yaml").write_text(PAPER_JOB.read_text().replace("../machine.yaml", "machine.yaml"))
     job = load_job(directory / "job.yaml")
     return job, _prepared(job)

@@ -132,8 +132,8 @@ def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None)
             report.add("override", f"largest safe {rate.safe_override * 100:.0f} % (set by {rate.limiting}); "
                                    f"ceiling {rate.ceiling * 100:.0f} % (motion.max_override "
                                    f"{machine.motion.max_override * 100:g} %, within the rate reserve "
-                                   f"{machine.motion.rate_reserve * 100:g} %); a hold from 100 % takes "
-                                   f"{ramp_duration(rate.ceiling, rate.slope, rate.curvature):.3f} s at most")
+                                   f"{machine.motion.rate_reserve * 100:g} %); a ramp over 0..{rate.ceiling * 100:.0f} % "
+                                   f"takes {ramp_duration(rate.ceiling, rate.slope, rate.curvature):.3f} s")
     for drive in machine.drives:
         try:
             csp_configuration(drive.node_id, machine.motion.cycle_time, machine.bus.heartbeat_period,

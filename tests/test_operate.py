@@ -1,0 +1,100 @@
+"""The operator's commands through the command slot: hold, resume, override, stop and estop, cycle by cycle."""
+
+import multiprocessing
+
+import numpy as np
+import pytest
+
+from orthoglide.config.job import load_job
+from orthoglide.run.checks import check_job
+from orthoglide.servo.operate import COMMAND, Code, Operator, State, send_command
+from orthoglide.servo.shared import Slot
+from orthoglide.stream.rate import PathTime, Rate, unit_ramp, validate_sent
+
+from conftest import PAPER_JOB
+
+
+@pytest.fixture(scope="module")
+def prepared():
+    job = load_job(PAPER_JOB)
+    report = check_job(job, job.machine.home)
+    return job.machine, report.stream, report.validation.targets, report.rate
+
+
+@pytest.fixture
+def slot():
+    slot = Slot(COMMAND)
+    yield slot
+    slot.close()
+
+
+def _servo(prepared, slot, writes, cycles):
+    """The servo's side, as the loop runs it: poll, step, advance tau, interpolate. writes: {cycle: (code, value)}."""
+    machine, stream, targets, limits = prepared
+    path = PathTime(targets, stream.velocity, machine)
+    operator = Operator(Rate(unit_ramp(limits, machine.motion.cycle_time), limits.ceiling), slot)
+    tau, taus, states, echoes = 0.0, np.empty(cycles), [], []
+    for cycle in range(cycles):
+        if cycle in writes:
+            send_command(slot, *writes[cycle])
+        operator.poll()
+        taus[cycle] = tau
+        states.append(operator.state)
+        echoes.append(operator.echo)
+        tau = min(tau + operator.step(), path.end)
+    return taus, path.sample(taus), states, echoes
+
+
+def test_hold_resume_and_override_through_the_slot_keep_the_limits_and_end_the_job(prepared, slot):
+    machine, stream, targets, _ = prepared
+    start = stream.path_start + 1000
+    writes = {start: (Code.HOLD,), start + 3000: (Code.OVERRIDE, 0.5), start + 3100: (Code.RESUME,),
+              start + 6000: (Code.OVERRIDE, 1.0)}
+    tau, sent, states, echoes = _servo(prepared, slot, writes, 2 * len(targets))
+    validate_sent(sent, tau, stream, machine)
+    assert State.HOLDING in states and State.HELD in states and State.RESUMING in states
+    assert states[start] == State.HOLDING and echoes[start] == 2            # taken in the cycle it was written
+    assert states[-1] == State.RUNNING and echoes[-1] == 8
+    np.testing.assert_array_equal(sent[-1], targets[-1])
+
+
+def test_stop_holds_on_the_path_then_ends_and_nothing_resumes_it(prepared, slot):
+    machine, stream, targets, _ = prepared
+    start = stream.path_start + 2000
+    tau, sent, states, _ = _servo(prepared, slot, {start: (Code.STOP,), start + 3000: (Code.RESUME,)}, start + 4000)
+    validate_sent(sent, tau, stream, machine)
+    assert states[-1] == State.STOPPED and tau[-1] == tau[-500]
+
+
+def test_estop_ends_at_once_and_the_job_cannot_resume(prepared, slot):
+    _, stream, _, _ = prepared
+    start = stream.path_start + 2000
+    _, _, states, _ = _servo(prepared, slot, {start: (Code.ESTOP,), start + 10: (Code.RESUME,)}, start + 100)
+    assert states[start] == State.ESTOP and states[-1] == State.ESTOP
+
+
+def test_a_command_being_written_is_taken_the_cycle_after_not_torn(prepared, slot):
+    machine, _, _, limits = prepared
+    operator = Operator(Rate(unit_ramp(limits, machine.motion.cycle_time), limits.ceiling), slot)
+    assert not operator.poll()                          # nothing new: an integer compare
+    record = slot.begin()                               # a writer stopped half-way
+    record["code"] = int(Code.HOLD)
+    assert not operator.poll() and operator.state == State.RUNNING
+    slot.end()
+    assert operator.poll() and operator.state == State.HOLDING
+
+
+def _writer(name, code, value):
+    slot = Slot.attach(name, COMMAND)
+    send_command(slot, code, value)
+    slot.close()
+
+
+def test_a_command_from_another_process_reaches_the_servo(prepared, slot):
+    machine, _, _, limits = prepared
+    operator = Operator(Rate(unit_ramp(limits, machine.motion.cycle_time), limits.ceiling), slot)
+    process = multiprocessing.get_context("spawn").Process(target=_writer, args=(slot.name, int(Code.OVERRIDE), 0.25))
+    process.start()
+    process.join(30)
+    assert process.exitcode == 0
+    assert operator.poll() and operator.override == 0.25 and operator.rate.target == 0.25
