@@ -30,6 +30,8 @@ EXIT_FAULT = 1
 EXIT_USAGE = 2
 EXIT_SIGINT = 130
 EXIT_SIGTERM = 143
+#: Status lines per second of `ctl status` when none is given.
+STATUS_RATE = 10.0
 
 
 class UserError(Exception):
@@ -393,6 +395,44 @@ def cmd_init(args) -> int:
     return 0
 
 
+def cmd_ctl(args) -> int:
+    import json
+    import math
+
+    from orthoglide.run.control import ControlError, request
+
+    message = {"cmd": args.what}
+    if args.value is not None and not math.isfinite(args.value):
+        raise UserError(f"ctl {args.what}: {args.value} is not a number")
+    if args.what == "override":
+        if args.value is None:
+            raise UserError("ctl override: give the override in percent, e.g. ctl RUN_DIR override 80")
+        message["value"] = args.value
+    elif args.what == "status":
+        message["rate"] = STATUS_RATE if args.value is None else args.value
+    elif args.value is not None:
+        raise UserError(f"ctl {args.what}: takes no value")
+    if args.count is not None and args.count < 1:
+        raise UserError(f"ctl --count {args.count}: give at least 1 line")
+    timeout = max(5.0, 3.0 / message["rate"]) if args.what == "status" and message["rate"] > 0 else 5.0
+    lines = 0
+    try:
+        for answer in request(args.run_dir, message, timeout):
+            if not answer.get("ok"):
+                raise UserError(f"{args.run_dir}: {answer.get('error')}")
+            print(json.dumps(answer), flush=True)
+            lines += "status" in answer
+            if args.what != "status" or (args.count is not None and lines >= args.count):
+                return 0
+    except ControlError as exc:
+        raise UserError(str(exc)) from None
+    except KeyboardInterrupt:
+        return EXIT_SIGINT
+    if args.what != "status":
+        raise UserError(f"{args.run_dir}: the run closed the control channel without answering")
+    return 0
+
+
 def cmd_report(args) -> int:
     from orthoglide.config.machine import load_machine
     from orthoglide.report.run_report import read_run, write_report
@@ -494,6 +534,15 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", help="directory for report.html and the figures (default RUN_DIR/report)")
     report.add_argument("--machine", help="machine file (default: the one the run's summary.json names)")
     report.set_defaults(run=cmd_report)
+
+    ctl = commands.add_parser("ctl", help="hold, resume, override, stop, estop or watch a running job")
+    ctl.add_argument("run_dir", metavar="RUN_DIR", help="the run's log directory (where its control.sock is)")
+    ctl.add_argument("what", metavar="COMMAND", choices=("hold", "resume", "override", "stop", "estop", "status"),
+                     help="hold, resume, override PERCENT, stop, estop, or status [HZ] (lines until Ctrl-C)")
+    ctl.add_argument("value", metavar="VALUE", type=float, nargs="?", help="override: percent; status: lines per second "
+                     f"(default {STATUS_RATE:g})")
+    ctl.add_argument("--count", type=int, metavar="N", help="status: stop after N lines")
+    ctl.set_defaults(run=cmd_ctl)
     return parser
 
 
