@@ -27,6 +27,7 @@ from orthoglide.model.differences import ORDERS, UNITS, differences
 from orthoglide.plan.planner import Plan, PlanError, plan_job, schedule_job
 from orthoglide.stream import chunks as ch
 from orthoglide.stream import setpoints as sp
+from orthoglide.stream.rate import RateLimits, ramp_duration, rate_limits, reserved
 from orthoglide.stream.validate import StreamReport
 
 log = logging.getLogger(__name__)
@@ -70,6 +71,7 @@ class PreflightReport:
     check: StreamCheck | None = None             # the validated stream's figures and digests
     stream: sp.Setpoints | None = None           # the whole stream, only when asked to keep it
     validation: StreamReport | None = None      # with the targets, in counts, exactly as they will be sent (kept)
+    rate: RateLimits | None = None              # what hold, resume and override may do on this stream
 
     @property
     def ok(self) -> bool:
@@ -97,16 +99,18 @@ def slowed_stream(job: Job, start_pose: np.ndarray | None, plan: Plan) -> sp.Set
 
     The setpoint stage never re-plans; this is where the job's owner does, up to
     `MAX_TIME_SCALE` times slower than the job's own feeds, beyond which it is refused.
-    `checked_stream` does the same in chunks.
+    `checked_stream` does the same in chunks. The stream is generated within `rate.reserved`
+    limits: the rest is the rate ramps'.
     """
+    machine = reserved(job.machine)
     planned_duration = float(plan.t[-1])
-    scale, needed = 1.0, sp.needed_time_scale(plan, job.machine)
+    scale, needed = 1.0, sp.needed_time_scale(plan, machine)
     while True:
         if needed > 1.0 + 1e-12:
             scale = slower(scale, needed, planned_duration, job.machine)
             plan = plan_job(job, plan.strategy, time_scale=scale)
         try:
-            return sp.generate(plan, job.machine, start_pose, time_scale=scale, planned_duration=planned_duration)
+            return sp.generate(plan, machine, start_pose, time_scale=scale, planned_duration=planned_duration)
         except sp.Stretched as exc:
             log.info("%s", exc)
             needed = exc.needed
@@ -171,6 +175,7 @@ def checked_stream(job: Job, start_pose: np.ndarray | None, *, keep: bool = Fals
     whatever the job's length. Raises `PlanError` or `SetpointError` as the whole job would.
     """
     machine = job.machine
+    generated = reserved(machine).limits                # the stream's limits: the rest is the rate ramps'
     scale, planned_duration = 1.0, None
     while True:
         schedule = schedule_job(job, time_scale=scale)
@@ -184,7 +189,7 @@ def checked_stream(job: Job, start_pose: np.ndarray | None, *, keep: bool = Fals
             if figures is not None and scale == 1.0:
                 figures.add(window)
                 figures.schedule = schedule
-            plan_use = np.maximum(plan_use, ch.plan_peaks(window, machine.motion.cycle_time) / machine.limits)
+            plan_use = np.maximum(plan_use, ch.plan_peaks(window, machine.motion.cycle_time) / generated)
             needed = max(1.0, *(float(np.max(plan_use[order])) ** (1.0 / (order + 1)) for order in range(3)))
             if followed is not None or (scale == 1.0 and needed > 1.0 + 1e-12):
                 continue                            # this stream is not the one: only the plan's rates still count
@@ -279,6 +284,17 @@ def check_job(job: Job, start_pose: np.ndarray | None, *, keep_stream: bool = Fa
                                                  check.planned_duration)
             report.validation = StreamReport(*check.use, check.path_deviation, targets)
         _stream_facts(report, job, check)
+        try:
+            rate = rate_limits(check.use * machine.limits, machine)
+        except ValueError as exc:
+            report.problems.append(str(exc))
+        else:
+            report.rate = rate
+            report.add("override", f"largest safe {rate.safe_override * 100:.0f} % (set by {rate.limiting}); "
+                                   f"ceiling {rate.ceiling * 100:.0f} % (motion.max_override "
+                                   f"{machine.motion.max_override * 100:g} %, within the rate reserve "
+                                   f"{machine.motion.rate_reserve * 100:g} %); a ramp over 0..{rate.ceiling * 100:.0f} % "
+                                   f"takes {ramp_duration(rate.ceiling, rate.slope, rate.curvature):.3f} s")
     for drive in machine.drives:
         try:
             csp_configuration(drive.node_id, machine.motion.cycle_time, machine.bus.heartbeat_period,

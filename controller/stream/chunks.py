@@ -24,6 +24,7 @@ import numpy as np
 from orthoglide.model.differences import peaks
 from orthoglide.plan import redundancy
 from orthoglide.plan.planner import Plan, Schedule, plan_rows
+from orthoglide.stream.rate import reserved
 from orthoglide.stream.setpoints import Setpoints, Tracker, approach
 from orthoglide.stream.validate import StreamValidator
 
@@ -105,8 +106,9 @@ class StreamBuilder:
 
     def __init__(self, schedule: Schedule, start_pose: np.ndarray | None):
         self.machine = schedule.job.machine
+        self.generator = reserved(self.machine)      # made within these limits, validated within the machine's
         self.start_pose = None if start_pose is None else np.asarray(start_pose, dtype=float)
-        self.tracker = Tracker(self.machine, schedule.count)
+        self.tracker = Tracker(self.generator, schedule.count)
         self.validator: StreamValidator | None = None
         self.path_start = 0
         self.index = 0
@@ -122,7 +124,7 @@ class StreamBuilder:
             self.validator = StreamValidator(self.machine, self.machine.motion.cycle_time, window.plan.assembly)
             start = self.start_pose
             if start is not None and np.max(np.abs(start - rows.rho[0])) > 1e-12:
-                ap, av, aa = approach(self.machine, start, rows.rho[0])
+                ap, av, aa = approach(self.generator, start, rows.rho[0])
                 p, v, a = (np.concatenate([x[:-1], y]) for x, y in ((ap, p), (av, v), (aa, a)))
                 self.path_start = len(ap) - 1
         first = self.validator.cycles

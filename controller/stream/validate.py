@@ -81,7 +81,7 @@ class StreamValidator:
         self.names = [j.name for j in machine.joints]
         # positions are inside the travel before their rates are judged: |p| is bounded by it
         self.magnitude = max(1.0, float(np.abs(np.r_[machine.lower, machine.upper]).max()))
-        self.quantum = 1.0 / np.array([d.counts_per_meter for d in machine.drives])
+        self.quantum = count_quantum(machine)
         self.tails = (np.empty((0, 3)), np.empty((0, 3)))
         self.use = np.zeros((3, 3))                # peak |difference| / limit: order x axis
         self.deviation = 0.0
@@ -99,8 +99,7 @@ class StreamValidator:
         sent = decode(self.machine, targets)
         self._check(np.concatenate([sent_tail, sent]), first - len(tail), self.quantum, "encoded ")
         if len(path_xy):
-            tool = kin.forward(self.machine.geometry, sent[len(sent) - len(path_xy):], self.assembly)
-            deviation = np.linalg.norm(tool - path_xy, axis=1)
+            deviation = path_deviation(self.machine, sent[len(sent) - len(path_xy):], path_xy, self.assembly)
             tolerance = self.machine.motion.path_tolerance
             if not np.all(np.isfinite(deviation)) or deviation.max() > tolerance:
                 row = int(np.argmax(np.where(np.isfinite(deviation), deviation, np.inf)))
@@ -119,30 +118,48 @@ class StreamValidator:
 
     def _check(self, position: np.ndarray, first: int, quantum: np.ndarray, what: str) -> np.ndarray:
         """Limits of rows `first`.. (rates allowed `quantum` m of rounding per axis); the peak uses."""
-        machine, dt = self.machine, self.dt
-        if not np.all(np.isfinite(position)):
-            self._refuse(f"{what}position", first + int(np.argmax(~np.all(np.isfinite(position), axis=1))), None,
-                         float("nan"), "is not a number")
-        for axis, joint in enumerate(machine.joints):
-            outside = (position[:, axis] < joint.min) | (position[:, axis] > joint.max)
-            if outside.any():
-                row = int(np.argmax(outside))
-                self._refuse(f"{what}position", first + row, axis, position[row, axis],
-                             f"m is outside {joint.min:g}..{joint.max:g} m")
-        use = np.zeros((3, 3))
-        for order, (name, unit) in enumerate(zip(ORDERS, UNITS), start=1):
-            limits = machine.limits[order - 1]
-            diff = np.abs(differences(position, dt, order))
-            rounding = 2 ** order * 4 * np.finfo(float).eps * self.magnitude / dt ** order
-            allowed = limits * (1 + LIMIT_SLACK) + rounding + 2 ** (order - 1) * quantum / dt ** order
-            over = diff > allowed
-            if over.any():
-                row, axis = np.unravel_index(int(np.argmax(over)), over.shape)
-                self._refuse(f"{what}{name}", first + int(row) + order, int(axis), diff[row, axis],
-                             f"{unit} exceeds {limits[axis]:g} {unit}")
-            if len(diff):
-                use[order - 1] = diff.max(axis=0) / limits
-        return use
+        return check_limits(position, quantum, self.machine, self.dt,
+                            lambda what, row, *rest: self._refuse(what, first + row, *rest), what, self.magnitude)
+
+
+def check_limits(position: np.ndarray, quantum: np.ndarray, machine: Machine, dt: float, refuse, what: str = "",
+                 magnitude: float | None = None) -> np.ndarray:
+    """Travel and rate limits of `position` (N, 3) m, rates allowed `quantum` m of rounding per axis
+    (and the floating point rounding of positions up to `magnitude` m, default the travel's);
+    `refuse(what, row, axis, value, limit)` raises at the first fault. The peak uses (3, 3)."""
+    if magnitude is None:
+        magnitude = max(1.0, float(np.abs(np.r_[machine.lower, machine.upper]).max()))
+    if not np.all(np.isfinite(position)):
+        refuse(f"{what}position", int(np.argmax(~np.all(np.isfinite(position), axis=1))), None,
+               float("nan"), "is not a number")
+    for axis, joint in enumerate(machine.joints):
+        outside = (position[:, axis] < joint.min) | (position[:, axis] > joint.max)
+        if outside.any():
+            row = int(np.argmax(outside))
+            refuse(f"{what}position", row, axis, position[row, axis], f"m is outside {joint.min:g}..{joint.max:g} m")
+    use = np.zeros((3, 3))
+    for order, (name, unit) in enumerate(zip(ORDERS, UNITS), start=1):
+        limits = machine.limits[order - 1]
+        diff = np.abs(differences(position, dt, order))
+        rounding = 2 ** order * 4 * np.finfo(float).eps * magnitude / dt ** order
+        allowed = limits * (1 + LIMIT_SLACK) + rounding + 2 ** (order - 1) * quantum / dt ** order
+        over = diff > allowed
+        if over.any():
+            row, axis = np.unravel_index(int(np.argmax(over)), over.shape)
+            refuse(f"{what}{name}", int(row) + order, int(axis), diff[row, axis], f"{unit} exceeds {limits[axis]:g} {unit}")
+        if len(diff):
+            use[order - 1] = diff.max(axis=0) / limits
+    return use
+
+
+def count_quantum(machine: Machine) -> np.ndarray:
+    """(3,) m: one count of each drive, the rounding the encoded targets' rates are allowed."""
+    return 1.0 / np.array([d.counts_per_meter for d in machine.drives])
+
+
+def path_deviation(machine: Machine, sent: np.ndarray, planned_xy: np.ndarray, assembly) -> np.ndarray:
+    """Distance (m) of the tool, by forward kinematics of the sent joint positions, from the planned points."""
+    return np.linalg.norm(kin.forward(machine.geometry, sent, assembly) - planned_xy, axis=1)
 
 
 def validate(setpoints: Setpoints, machine: Machine) -> StreamReport:
