@@ -1,9 +1,11 @@
-"""A setpoint feed that holds a whole array of targets: the servo loop's input without a producer."""
+"""The servo loop's inputs without a producer or an operator: a whole array of targets, no commands."""
 
 import numpy as np
 
 from orthoglide.servo.feed import SETPOINT, SetpointFeed
-from orthoglide.servo.shared import Ring
+from orthoglide.servo.operate import COMMAND, Operator
+from orthoglide.servo.shared import Ring, Slot
+from orthoglide.stream.rate import Rate
 
 
 def whole_feed(targets) -> SetpointFeed:
@@ -15,6 +17,11 @@ def whole_feed(targets) -> SetpointFeed:
     return SetpointFeed(ring, len(targets))
 
 
-def stop_here(row) -> np.ndarray:
-    """The 'stop' of a test: hold the row's targets one cycle."""
-    return row["targets"][None].copy()
+def idle_operator() -> Operator:
+    """An operator nobody commands: the rate stays 1."""
+    return Operator(Rate(np.array([0.0, 1.0]), 1.0), Slot(COMMAND))
+
+
+def stop_here(targets, velocity, acceleration) -> np.ndarray:
+    """The 'stop' of a test: hold the targets one cycle."""
+    return np.asarray(targets)[None].copy()

@@ -87,7 +87,7 @@ def _servo(operator: Operator, status: Slot, taken: list, until: threading.Event
     """The servo's side, as the loop does it: poll the command slot, step the rate, publish the status."""
     record = np.zeros((), STATUS)
     act = operator.act
-    operator.act = lambda code, value: (taken.append((Code(code), value)), act(code, value))
+    operator.act = lambda code, value, *words: (taken.append((Code(code), value)), act(code, value, *words))
     cycle = 0
     while not until.is_set():
         operator.poll()

@@ -17,7 +17,7 @@ from conftest import PAPER_JOB
 @pytest.fixture(scope="module")
 def prepared():
     job = load_job(PAPER_JOB)
-    report = check_job(job, job.machine.home)
+    report = check_job(job, job.machine.home, keep_stream=True)
     return job.machine, report.stream, report.validation.targets, report.rate
 
 

@@ -13,8 +13,7 @@ from orthoglide.cli.main import main
 from orthoglide.config.job import load_job
 from orthoglide.run.run import RunFailed, home_counts_of, run_job
 from orthoglide.run.checks import check_job
-from orthoglide.stream.stop import controlled_stop
-from orthoglide.stream.validate import decode, encode
+from orthoglide.stream.rate import validate_sent
 from orthoglide.drivers.sim_drive import SimulatedDrives
 
 from conftest import PAPER_JOB
@@ -126,31 +125,28 @@ def test_the_run_refuses_a_bad_job_before_any_drive_is_enabled(job_files, tmp_pa
     assert not (tmp_path / "bus.log").exists()
 
 
-def test_ctrl_c_mid_run_ends_in_a_controlled_stop_within_the_limits(short_job, tmp_path, request):
+def test_ctrl_c_mid_run_holds_on_the_path_within_the_limits_then_ends_at_rest(job_files, tmp_path, request):
+    short_job = load_job(job_files(SHORT_JOB.replace("duration: 2.0", "duration: 5.0")))   # room for the hold
     result = run_with(short_job, tmp_path, request, lambda sims: os.kill(os.getpid(), signal.SIGINT), at=1000)
     assert result.loop.outcome == "stopped" and "SIGINT" in result.loop.reason
     machine = short_job.machine
-    frames = read_frames(tmp_path)
-    sent = rpdo_targets(frames, NODES)
-    cpm = np.array([d.counts_per_meter for d in machine.drives])
-    position = decode(machine, sent)
-    stop = result.loop.stop_cycle
+    sent = rpdo_targets(read_frames(tmp_path), NODES)
+    feedback = np.genfromtxt(tmp_path / "feedback.csv", delimiter=",", names=True)
+    tau = feedback["tau"]
+    assert len(tau) == len(sent)
     start = json.loads((tmp_path / "summary.json").read_text())["start_pose"]
-    stream = check_job(short_job, np.array(start), keep_stream=True).stream     # as validated, and sent
+    report = check_job(short_job, np.array(start), keep_stream=True)     # as validated, and sent
+    stream, targets = report.stream, report.validation.targets
+    stop = result.loop.stop_cycle
     assert 100 < stop < len(stream.position) - 100
-    # the targets before the stop are the validated stream; after it, a ramp to rest
-    expected = encode(machine, stream.position[:stop])
-    np.testing.assert_array_equal(sent[:stop], expected)
-    dt = machine.motion.cycle_time
-    for order, limit in ((1, machine.max_velocity), (2, machine.max_acceleration), (3, machine.max_jerk)):
-        diff = np.abs(np.diff(position[stop - 5:], n=order, axis=0)) / dt ** order
-        # counts are 10 nm: quantisation adds at most 2^order * 0.5 count per difference
-        slack = 2 ** order * 0.5 / cpm / dt ** order
-        assert np.all(diff <= limit * (1 + 1e-6) + slack), order
-    np.testing.assert_array_equal(sent[-1], sent[-2])                 # at rest at the end
-    ramp = controlled_stop(machine, stream.position[stop - 1], stream.velocity[stop - 1],
-                           stream.acceleration[stop - 1])
-    np.testing.assert_array_equal(sent[stop:stop + len(ramp)], encode(machine, ramp))
+    # up to the stop the validated targets, row by row; then the hold ramps the rate down
+    np.testing.assert_array_equal(sent[:stop], targets[:stop])
+    np.testing.assert_array_equal(tau[:stop], np.arange(stop))
+    assert np.all(np.diff(tau) >= 0) and tau[-1] < len(stream.position) - 100     # it stopped on the path
+    assert np.any(tau[stop:] != np.round(tau[stop:]))                        # between rows: interpolated
+    validate_sent(sent, tau, stream, machine)          # every limit and the path tolerance, as a job's
+    assert np.all(sent[-20:] == sent[-1])                                    # at rest at the end
+    assert np.all(feedback["rate"][-20:] == 0.0)
 
 
 def test_the_log_is_on_disk_while_the_job_runs(short_job, tmp_path, request):

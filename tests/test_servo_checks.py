@@ -23,7 +23,7 @@ from orthoglide.drivers.drive import DriveGroup
 from orthoglide.drivers.sim_drive import SimulatedDrives
 from orthoglide.servo.loop import AxisChecks, Outcome, ServoLoop, StopRequest
 from orthoglide.servo.state import CycleRecords
-from servofeed import stop_here, whole_feed
+from servofeed import idle_operator, stop_here, whole_feed
 
 NODES = (1, 2, 3)
 START = (1_000, 200_000, 300_000)
@@ -58,7 +58,7 @@ def run_loop(group, counts, action=None, at=300, timeout=100):
     targets = (np.asarray(counts, np.int64)[None, :] + SLOPE * np.arange(CYCLES)[:, None]).astype(np.int32)
     records = CycleRecords(CYCLES + 100)
     checks = AxisChecks(("table", "slider_a", "slider_b"), np.full(3, COUNTS_PER_METER), np.full(3, LOOP_LIMIT), timeout)
-    loop = ServoLoop(group, whole_feed(targets), 0.001, checks, records, StopRequest(), stop_here)
+    loop = ServoLoop(group, whole_feed(targets), 0.001, checks, records, StopRequest(), stop_here, idle_operator())
 
     def watch():
         while records.done < at:
@@ -123,7 +123,7 @@ def test_a_run_that_would_outlast_its_records_stops_as_a_fault_before_overflowin
     targets = (np.asarray(counts, np.int64)[None, :] + SLOPE * np.arange(500)[:, None]).astype(np.int32)
     records = CycleRecords(200)
     checks = AxisChecks(("table", "slider_a", "slider_b"), np.full(3, COUNTS_PER_METER), np.full(3, LOOP_LIMIT), 100)
-    result = ServoLoop(group, whole_feed(targets), 0.001, checks, records, StopRequest(), stop_here).run()
+    result = ServoLoop(group, whole_feed(targets), 0.001, checks, records, StopRequest(), stop_here, idle_operator()).run()
     assert result.outcome is Outcome.FAULT and result.reason == "the run outlasted its log capacity"
     assert result.stop_cycle == 200 and records.done == 200
 

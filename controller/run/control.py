@@ -88,18 +88,17 @@ class CommandQueue:
     def __init__(self, slot: Slot, echoed: Callable[[], int]):
         self.slot = slot
         self.echoed = echoed
-        self._pending: collections.deque[tuple[Code, float]] = collections.deque()
+        self._pending: collections.deque[tuple[Code, float, str, int | None]] = collections.deque()
         self._written = slot.sequence
 
-    def submit(self, code: Code, value: float = 0.0) -> None:
-        self._pending.append((Code(code), float(value)))
+    def submit(self, code: Code, value: float = 0.0, reason: str = "", signum: int | None = None) -> None:
+        self._pending.append((Code(code), float(value), reason, signum))
 
     def forward(self) -> bool:
         """Write the next command if the servo has taken the last one (True if one was written)."""
         if not self._pending or self.echoed() < self._written:
             return False
-        code, value = self._pending.popleft()
-        self._written = send_command(self.slot, code, value)
+        self._written = send_command(self.slot, *self._pending.popleft())
         return True
 
 

@@ -39,8 +39,10 @@ from orthoglide.drivers.busload import BusLoadError
 from orthoglide.drivers.sim_drive import SimulatedDrives, SimulatedDrivesProcess
 from orthoglide.run.checks import StreamCheck, bus_load, bus_load_fact, check_job, tool_event_cycles
 from orthoglide.run.producer import Producer, ProducerError
-from orthoglide.servo.commands import COMMAND, Command, CommandSlot
+from orthoglide.run.control import CommandQueue, ControlError, ControlServer, slot_status
+from orthoglide.run.keys import Keys
 from orthoglide.servo.feed import SETPOINT
+from orthoglide.servo.operate import COMMAND, STATUS, Code
 from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome
 from orthoglide.servo.process import ServoProcess, ServoSpec, ServoThread, drive_group, open_bus, stop_all
 from orthoglide.servo.runlog import CAPTURE_FRAMES, FRAME, RunLog
@@ -92,7 +94,7 @@ def home_counts_of(machine: Machine, pose: np.ndarray | None = None) -> list[int
 
 
 def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, progress: Progress | None = None,
-            realtime: bool = True, simulated: SimulatedDrives | None = None) -> RunResult:
+            realtime: bool = True, simulated: SimulatedDrives | None = None, keys: int | None = None) -> RunResult:
     """Run the job; `RunRefused` before anything moves, `RunFailed` on a fault.
 
     The servo side (`orthoglide.servo.process`) owns the bus: in a process of its own,
@@ -100,7 +102,9 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     drives are started here, unless the caller passes its own started `simulated`
     drives (tests do, to inject faults); with `bus.simulated_drives` on a bus that
     crosses processes, they run in a process of their own. `progress` is called from a
-    thread of its own about every `PROGRESS_PERIOD` while the loop runs.
+    thread of its own about every `PROGRESS_PERIOD` while the loop runs. While it runs, the
+    control channel (`control.sock` in the log directory) takes hold, resume, override,
+    stop and E-stop, and so do the keys of the terminal `keys` (a file descriptor) if given.
     """
     machine = job.machine
     report = check_job(job, machine.home)                         # 1: before any bus is opened
@@ -115,7 +119,7 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     cycle = machine.motion.cycle_time
     with ExitStack() as stack:
         shared = stack.enter_context(_Shared(_capacity(cycle), int(SETPOINT_RING_SECONDS / cycle)))
-        requests = _Requests(shared.commands)
+        requests = _Requests(shared)
         runlog = RunLog(log_dir, shared.records, on_failure=requests)   # a log that cannot be written stops the job
         runlog.capture(shared.frames, channel)
         stack.callback(lambda: runlog.close(summary))
@@ -166,8 +170,9 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
             summary.update(reason=str(exc))
             servo.conn.send(("refuse",))
             raise RunRefused(str(exc)) from None
-        servo.conn.send(("go", producer.total))                   # 4: the servo enables and streams
-        with _signals(requests), _reporting(progress, shared.records, producer.total, machine):
+        servo.conn.send(("go", producer.total, report.rate))      # 4: the servo enables and streams
+        with _signals(requests), _reporting(progress, shared.records, producer.total, machine), \
+                _operating(log_dir, requests, shared, report.rate.ceiling, keys):
             kind, *said = _receive(servo, requests)
         if kind != "result":
             _failed(summary, kind, said)
@@ -249,47 +254,72 @@ class _Shared:
         self.records = CycleRecords(records)
         self.frames = Ring(FRAME, CAPTURE_FRAMES)
         self.setpoints = Ring(SETPOINT, setpoints)
-        self.commands = CommandSlot(Slot(COMMAND))
+        self.commands = Slot(COMMAND)
+        self.status = Slot(STATUS)
 
     @property
     def names(self) -> tuple:
         return ((self.records.name, self.records.capacity), (self.frames.name, self.frames.capacity),
-                (self.setpoints.name, self.setpoints.capacity), self.commands.slot.name)
+                (self.setpoints.name, self.setpoints.capacity), self.commands.name, self.status.name)
 
     def __enter__(self) -> _Shared:
         return self
 
     def __exit__(self, *exc) -> None:
-        for block in (self.frames, self.setpoints, self.commands.slot):
+        for block in (self.frames, self.setpoints, self.commands, self.status):
             block.close()
         self.records.close()
 
 
 class _Requests:
-    """Stops asked for by signals and by the run log, written into the command slot by the main thread.
+    """Every command for the servo, from any thread, written into the command slot by the main thread.
 
-    A signal handler or the run log's thread only appends to a list; the slot has one
-    writer, the main thread, in `forward`. The first request is a controlled stop; a
-    second signal during it is an abort, as on a fault.
+    Signal handlers, the run log's thread, the producer, the control channel and the keys
+    only append (`__call__` for a stop, `submit` for any command); `forward`, from the main
+    thread, writes them into the slot one at a time (`CommandQueue`: the next once the
+    servo echoed the last). The first stop holds on the path and ends the job; a second
+    signal during it is an abort, as on a fault.
     """
 
-    def __init__(self, commands: CommandSlot):
-        self.commands = commands
+    def __init__(self, shared: _Shared):
+        status = np.zeros((), STATUS)
+
+        def echoed() -> int:
+            return int(status["echo"]) if shared.status.read(status) >= 0 else -1
+        self.queue = CommandQueue(shared.commands, echoed)
         self.first: str | None = None
         self.signal: int | None = None
-        self._pending: list[tuple[str, int | None]] = []
+        self._stops: list[tuple[str, int | None]] = []
 
     def __call__(self, reason: str, signum: int | None = None) -> None:
-        self._pending.append((reason, signum))
+        self._stops.append((reason, signum))
+
+    def submit(self, code: Code, value: float = 0.0) -> None:
+        self.queue.submit(code, value)
 
     def forward(self) -> None:
-        while self._pending:
-            reason, signum = self._pending.pop(0)
+        while self._stops:
+            reason, signum = self._stops.pop(0)
             if self.first is None:
                 self.first, self.signal = reason, signum
-                self.commands.send(Command.STOP, reason, signum)
+                self.queue.submit(Code.STOP, 0.0, reason, signum)
             elif signum is not None:
-                self.commands.send(Command.ABORT, f"{reason} again during the controlled stop ({self.first})")
+                self.queue.submit(Code.ABORT, 0.0, f"{reason} again during the controlled stop ({self.first})")
+        self.queue.forward()
+
+
+@contextmanager
+def _operating(log_dir: Path, requests: _Requests, shared: _Shared, ceiling: float, keys: int | None):
+    """The control channel, and the terminal's keys if given, for as long as the loop runs."""
+    status = slot_status(shared.status)
+    with ExitStack() as stack:
+        try:
+            stack.enter_context(ControlServer(log_dir, requests.submit, status, ceiling=ceiling))
+        except ControlError as exc:
+            log.warning("no control channel: %s", exc)
+        if keys is not None:
+            stack.enter_context(Keys(keys, requests.submit, status, ceiling=ceiling))
+        yield
 
 
 def _tool_events(check: StreamCheck) -> list[dict]:

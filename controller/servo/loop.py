@@ -38,9 +38,11 @@ import numpy as np
 
 from orthoglide.drivers import cia402
 from orthoglide.servo.clock import CycleClock, CycleStats
-from orthoglide.servo.commands import Command, CommandSlot
 from orthoglide.servo.feed import SetpointFeed
-from orthoglide.servo.state import ACTUAL, FOLLOWING_ERROR, GRID, LATENESS, SENT, STATUS, CycleRecords
+from orthoglide.servo.operate import STATUS, Code, Operator, State
+from orthoglide.servo.shared import Slot
+from orthoglide.servo.state import (ACTUAL, FOLLOWING_ERROR, GRID, LATENESS, RATE, SENT, STATE, STATUSWORD, TAU,
+                                    CycleRecords)
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +97,8 @@ class AxisChecks:
 #: disabled) and no following error (bit 13).
 RUNNING_MASK = cia402.SW_STATES['OPERATION ENABLED'][0] | cia402.SW_CSP_FOLLOWING_ERROR
 RUNNING = cia402.SW_STATES['OPERATION ENABLED'][1]
+HOLD_CYCLES = 20          # cycles at rest on the path after a stop before the loop ends (the drives settle)
+ESTOP_CYCLES = 100        # cycles the quick-stop controlword is sent after an E-stop
 _BIT_NAMES = {7: "warning", 8: "manufacturer-specific", 10: "target reached", 11: "internal limit active",
               14: "manufacturer-specific", 15: "manufacturer-specific"}
 
@@ -118,10 +122,17 @@ class ServoLoop:
     """Streams one job; `run` returns a `LoopResult`. The caller disables the drives."""
 
     def __init__(self, drives, feed: SetpointFeed, cycle_time: float, checks: AxisChecks,
-                 records: CycleRecords, stop: StopRequest, stop_from: Callable[[np.ndarray], np.ndarray],
-                 commands: CommandSlot | None = None):
+                 records: CycleRecords, stop: StopRequest,
+                 stop_from: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+                 operator: Operator, status: Slot | None = None, counts_per_row: np.ndarray | None = None):
+        """stop_from(targets, velocity, acceleration): the joint-space stop's targets (counts) from a
+        state; counts_per_row: (axes,) counts per row of the stream per m/s (cycle x counts/m x sign),
+        what the interpolation between rows needs."""
         self.drives, self.feed, self.cycle_time, self.checks = drives, feed, cycle_time, checks
-        self.records, self.stop, self.stop_from, self.commands = records, stop, stop_from, commands
+        self.records, self.stop, self.stop_from = records, stop, stop_from
+        self.operator, self.status = operator, status
+        self.counts_per_row = (np.asarray(counts_per_row, float) if counts_per_row is not None
+                               else cycle_time * checks.counts_per_meter)
         self._worst = np.zeros(len(drives.node_ids))     # (axes,) m, so far
         self._clock: CycleClock | None = None
 
@@ -174,9 +185,23 @@ class ServoLoop:
         worst = self._worst = np.zeros(axes_count)
         axes = np.arange(axes_count)
         limits, counts_per_meter, timeout = checks.following_error, checks.counts_per_meter, checks.feedback_timeout
-        commands = self.commands
-        base = 0                 # release of row 0 of the active targets
-        k = -1                   # row of the active targets sent last
+        operator = self.operator
+        status_slot = self.status
+        status_record = status_slot.record if status_slot is not None else np.zeros((), STATUS)
+        per_row = self.counts_per_row
+        p0 = np.zeros(axes_count)                          # the interpolation's arrays, made before the job
+        p1 = np.zeros(axes_count)
+        m0 = np.zeros(axes_count)
+        m1 = np.zeros(axes_count)
+        c2 = np.zeros(axes_count)
+        c3 = np.zeros(axes_count)
+        value = np.zeros(axes_count)
+        target = np.zeros(axes_count, np.int64)
+        end = float(total - 1)
+        tau, rate = 0.0, 1.0     # path time (rows of the stream) and its rate this cycle
+        base = 0                 # release of row 0 of the joint-space stop
+        estop_at = None          # release at which the E-stop went out
+        at_rest = 0              # cycles sent at rest after a stop on the path
         outcome, reason, stop_cycle = Outcome.COMPLETED, "the job ran to its end", None
         drives.reset_feedback()
         clock.start()
@@ -190,39 +215,92 @@ class ServoLoop:
             if i - records.taken >= capacity:
                 return Outcome.FAULT, (f"the run log fell {capacity} cycles behind" if records.taken
                                        else "the run outlasted its log capacity"), i, worst
-            if commands is not None:
-                command = commands.poll()
-                if command is not None:
-                    code, words, signum = command
-                    if code is Command.ABORT:
-                        return Outcome.FAULT, words, i, worst
-                    if code is Command.STOP:
-                        self.stop(words, signum)
+            if operator.poll():
+                if operator.aborted is not None:
+                    return Outcome.FAULT, operator.aborted, i, worst
+                if operator.state is State.ESTOP and estop_at is None:
+                    estop_at, stop_cycle = i, i
+                    outcome, reason = Outcome.STOPPED, operator.reason
+                elif operator.state is State.STOPPING and stop_cycle is None:
+                    stop_cycle = i
+                    outcome, reason = Outcome.STOPPED, operator.reason
             if self.stop.abort is not None:
                 return Outcome.FAULT, self.stop.abort, i, worst
-            if self.stop.reason is not None and stop_cycle is None:
+            if self.stop.reason is not None and stop_cycle is None:       # the servo process's own signal
+                operator.act(Code.STOP, 0.0, self.stop.reason, self.stop.signal)
                 stop_cycle = i
-                stopping = self.stop_from(feed.row(max(k, 0)))     # the row sent last is kept
-                total, base = len(stopping), i
                 outcome, reason = Outcome.STOPPED, self.stop.reason
-            k = i - base
-            if k >= total:
-                break
-            if stopping is None:
-                if not feed.has(k):
-                    return Outcome.FAULT, f"the setpoint producer fell behind: row {k} was not there in time", i, worst
-                target = feed.row(k)["targets"]
+            controlword = cia402.CW_ENABLE_OPERATION
+            at = tau                                                     # the path time of this cycle's target
+            if stopping is not None:                                     # the joint-space stop
+                k = i - base
+                if k >= len(stopping):
+                    break
+                target[:] = stopping[k]
+            elif estop_at is not None:                                   # every drive's quick stop, this cycle
+                if i - estop_at >= ESTOP_CYCLES:
+                    break
+                controlword = cia402.CW_QUICK_STOP
             else:
-                target = stopping[k]
-            drives.send_targets(target)
+                rate = operator.step()
+                k = int(tau)
+                if k >= end:
+                    if not feed.has(total - 1):
+                        return Outcome.FAULT, self._behind(total - 1), i, worst
+                    target[:] = feed.row(total - 1)["targets"]
+                    if tau > end:
+                        break
+                    tau = end + 1.0                                      # the last row is sent once
+                    at = end
+                elif not feed.has(k + 1):
+                    # the producer fell behind: stop in joint space from what was sent last
+                    stopping = self.stop_from(target, rate * feed.row(k)["velocity"],
+                                              rate * rate * feed.row(k)["acceleration"])
+                    base = i
+                    stop_cycle, outcome, reason = i, Outcome.FAULT, self._behind(k + 1)
+                    log.error("%s", reason)
+                    target[:] = stopping[0]
+                else:
+                    u = tau - k
+                    row = feed.row(k)
+                    if u == 0.0:                                         # a whole row: the validated target
+                        target[:] = row["targets"]
+                    else:                                                # cubic Hermite in counts between rows
+                        following = feed.row(k + 1)
+                        np.copyto(p0, row["targets"])
+                        np.copyto(p1, following["targets"])
+                        np.multiply(row["velocity"], per_row, out=m0)
+                        np.multiply(following["velocity"], per_row, out=m1)
+                        np.subtract(p1, p0, out=c2)
+                        np.multiply(c2, -2.0, out=c3)
+                        c3 += m0
+                        c3 += m1
+                        c2 *= 3.0
+                        c2 -= m0
+                        c2 -= m0
+                        c2 -= m1
+                        np.multiply(c3, u, out=value)
+                        value += c2
+                        value *= u
+                        value += m0
+                        value *= u
+                        value += p0
+                        np.rint(value, out=value)
+                        np.copyto(target, value, casting="unsafe")
+                    if k:
+                        feed.consumed(k - 1)                             # rows k and k + 1 stay
+                    if operator.state is State.STOPPED:
+                        at_rest += 1
+                        if at_rest > HOLD_CYCLES:
+                            break
+                    tau = min(tau + rate, end) if rate else tau
+            drives.send_targets(target, controlword)
             sent[i & (history - 1)] = target
-            if stopping is None and k:
-                feed.consumed(k - 1)                # row k stays: a stop starts from it
             # -- what the drives said about the cycles before ------------------------------
             drives.receive()
             drives.read_feedback(received, status, actual)
             fault = drives.poll_faults(time.monotonic())       # EMCY, heartbeat lost or NMT state
-            if fault is None:
+            if fault is None and estop_at is None:      # after an E-stop the drives leave OPERATION ENABLED
                 if i > timeout and i - received.min() > timeout:
                     node = drives.node_ids[int(np.argmin(received))]
                     fault = f"drive {node}: no feedback for {i - int(received.min())} cycles"
@@ -253,10 +331,26 @@ class ServoLoop:
             row[GRID] = grid
             row[LATENESS] = clock.last_lateness_ns / 1000.0
             row[SENT] = target
-            row[STATUS] = status
+            row[STATUSWORD] = status
             row[ACTUAL] = actual
             row[FOLLOWING_ERROR] = error
+            row[TAU] = at
+            row[RATE] = rate
+            row[STATE] = operator.state
             records.done = i + 1
+            if status_slot is not None:
+                status_slot.begin()
+                status_record["heartbeat"] = i
+                status_record["echo"] = operator.echo
+                status_record["cycle"] = i
+                status_record["state"] = operator.state
+                status_record["tau"] = tau
+                status_record["rate"] = rate
+                status_record["override"] = operator.override
+                status_slot.end()
             if fault is not None:
                 return Outcome.FAULT, fault, i, worst
         return outcome, reason, stop_cycle, worst
+
+    def _behind(self, row: int) -> str:
+        return f"the setpoint producer fell behind: row {row} was not there in time"

@@ -38,9 +38,11 @@ class Code(enum.IntEnum):
     OVERRIDE = 3      # value: the new override (1.0 = 100 %)
     STOP = 4
     ESTOP = 5
+    ABORT = 6         # stop at once, as on a fault (a second Ctrl-C during a stop)
 
 
-COMMAND = np.dtype([("code", "u1"), ("value", "<f8")])
+REASON_BYTES = 200
+COMMAND = np.dtype([("code", "u1"), ("value", "<f8"), ("signal", "<i4"), ("reason", f"S{REASON_BYTES}")])
 STATUS = np.dtype([("heartbeat", "<u8"), ("echo", "<u8"), ("cycle", "<i8"), ("state", "u1"),
                    ("tau", "<f8"), ("rate", "<f8"), ("override", "<f8")])
 
@@ -56,6 +58,9 @@ class Operator:
         self.state = State.RUNNING
         self.override = 1.0
         self.echo = commands.sequence & ~1         # commands written before the job are not taken
+        self.reason = ""                            # why the job stops, in words
+        self.signal: int | None = None              # the signal that asked for the stop, if one did
+        self.aborted: str | None = None             # an abort: the loop stops at once, as on a fault
         self._record = np.zeros((), COMMAND)
 
     def poll(self) -> bool:
@@ -66,20 +71,27 @@ class Operator:
         if number < 0:                              # being written: next cycle
             return False
         self.echo = number
-        self.act(int(self._record["code"]), float(self._record["value"]))
+        record = self._record
+        self.act(int(record["code"]), float(record["value"]), bytes(record["reason"]).decode("utf-8", "replace"),
+                 int(record["signal"]) or None)
         return True
 
-    def act(self, code: int, value: float) -> None:
+    def act(self, code: int, value: float, reason: str = "", signum: int | None = None) -> None:
         state = self.state
+        if code == Code.ABORT:
+            self.aborted = reason or "aborted"
+            return
         if state in _ENDED:
             return
         if code == Code.ESTOP:
             self.state = State.ESTOP
+            self.reason = reason or "E-stop"
         elif state == State.STOPPING:
             return                                  # a stop is final; only an estop overrides it
         elif code == Code.STOP:
             self.rate.command(0.0)
             self.state = State.STOPPING
+            self.reason, self.signal = reason or "stopped on request", signum
         elif code == Code.HOLD:
             self.rate.command(0.0)
             self.state = State.HOLDING
@@ -104,10 +116,12 @@ class Operator:
         return r
 
 
-def send_command(slot: Slot, code: Code, value: float = 0.0) -> int:
+def send_command(slot: Slot, code: Code, value: float = 0.0, reason: str = "", signum: int | None = None) -> int:
     """Write one command (the writer's side); its number, which the servo echoes once it has taken it."""
     record = slot.begin()
     record["code"] = int(code)
     record["value"] = value
+    record["signal"] = signum or 0
+    record["reason"] = reason.encode("utf-8", "replace")[:REASON_BYTES]
     slot.end()
     return slot.sequence

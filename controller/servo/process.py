@@ -34,14 +34,15 @@ import numpy as np
 from orthoglide.config.machine import Machine
 from orthoglide.drivers.drive import DriveError, DriveGroup
 from orthoglide.servo.clock import realtime_restore, realtime_setup
-from orthoglide.servo.commands import COMMAND, CommandSlot
 from orthoglide.servo.feed import SETPOINT, SetpointFeed
 from orthoglide.servo.loop import AxisChecks, ServoLoop, StopRequest
+from orthoglide.servo.operate import COMMAND, STATUS, Operator
 from orthoglide.servo.runlog import FRAME, CapturedBus
 from orthoglide.servo.shared import Ring, Slot
 from orthoglide.servo.state import CycleRecords
+from orthoglide.stream.rate import Rate, unit_ramp
 from orthoglide.stream.stop import controlled_stop, held
-from orthoglide.stream.validate import encode
+from orthoglide.stream.validate import decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +61,7 @@ class ServoSpec:
     frames: tuple[str, int]
     setpoints: tuple[str, int]
     commands: str
+    status: str
     realtime: bool
 
 
@@ -97,7 +99,8 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
     records = CycleRecords(spec.records[1], spec.records[0])
     frames = Ring.attach(spec.frames[0], FRAME, spec.frames[1])
     ring = Ring.attach(spec.setpoints[0], SETPOINT, spec.setpoints[1])
-    commands = CommandSlot(Slot.attach(spec.commands, COMMAND))
+    commands = Slot.attach(spec.commands, COMMAND)
+    status = Slot.attach(spec.status, STATUS)
     bus = group = None
     try:
         try:
@@ -118,14 +121,17 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
             if verdict[0] != "go":
                 group.bring_down()
                 return
-            total = verdict[1]                                   # setpoint rows of the validated job
+            total, rate = verdict[1:]            # setpoint rows of the validated job, what its rate may do
             try:
                 group.enable(counts)
             except DriveError as exc:
                 conn.send(("failed", str(exc)))
                 return
-            loop = ServoLoop(group, SetpointFeed(ring, total), machine.motion.cycle_time, spec.checks,
-                             records, stop, lambda row: stop_targets(machine, row), commands)
+            cycle = machine.motion.cycle_time
+            operator = Operator(Rate(unit_ramp(rate, cycle), rate.ceiling), commands)
+            per_row = cycle * np.array([d.counts_per_meter * d.sign for d in machine.drives])
+            loop = ServoLoop(group, SetpointFeed(ring, total), cycle, spec.checks, records, stop,
+                             lambda *state: stop_targets(machine, *state), operator, status, per_row)
             with _realtime(spec.realtime):
                 result = loop.run()                              # a fault inside is its result
             down = None
@@ -147,14 +153,15 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
     finally:
         if bus is not None:
             bus.shutdown()
-        for block in (frames, ring, commands.slot):
+        for block in (frames, ring, commands, status):
             block.close()
         records.close()
 
 
-def stop_targets(machine: Machine, row: np.ndarray) -> np.ndarray:
-    """The controlled stop from the state of a setpoint row, then a hold: counts."""
-    ramp = controlled_stop(machine, row["position"], row["velocity"], row["acceleration"])
+def stop_targets(machine: Machine, targets: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
+    """The joint-space stop from the targets sent last (counts) and the stream's velocity and
+    acceleration there, then a hold: counts."""
+    ramp = controlled_stop(machine, decode(machine, np.asarray(targets)[None])[0], velocity, acceleration)
     log.info("controlled stop: %d cycles of ramp", len(ramp))
     return held(encode(machine, ramp))
 

@@ -254,7 +254,7 @@ class RunLog:
         if done > self._written:
             rows = self.records.read(self._written, done)
             np.savetxt(self._feedback, rows, delimiter=",",
-                       fmt=["%.0f", "%.1f"] + ["%.0f"] * 9 + ["%.9f"] * 3)
+                       fmt=["%.0f", "%.1f"] + ["%.0f"] * 9 + ["%.9f"] * 3 + ["%.6f", "%.6f", "%.0f"])
             self._feedback.flush()
             self._written = self.records.taken = done
 

@@ -12,8 +12,10 @@ from multiprocessing import shared_memory
 import numpy as np
 
 COLUMNS = ("grid_cycle", "lateness_us", "sent1", "sent2", "sent3", "status1", "status2", "status3",
-           "actual1", "actual2", "actual3", "following_error1", "following_error2", "following_error3")
-GRID, LATENESS, SENT, STATUS, ACTUAL, FOLLOWING_ERROR = 0, 1, slice(2, 5), slice(5, 8), slice(8, 11), slice(11, 14)
+           "actual1", "actual2", "actual3", "following_error1", "following_error2", "following_error3",
+           "tau", "rate", "state")
+GRID, LATENESS, SENT, STATUSWORD, ACTUAL, FOLLOWING_ERROR = 0, 1, slice(2, 5), slice(5, 8), slice(8, 11), slice(11, 14)
+TAU, RATE, STATE = 14, 15, 16       # path time (stream rows), its rate, the operator's state (`operate.State`)
 
 
 class CycleRecords:
