@@ -75,6 +75,11 @@ MODES_OF_OPERATION_DISPLAY: Final = Entry(0x6061, 0, 8)    # Modes of operation 
 POSITION_ACTUAL_VALUE: Final =      Entry(0x6064, 0, 32)   # Position actual value (counts)
 FOLLOWING_ERROR_WINDOW: Final =     Entry(0x6065, 0, 32)   # Following error window (counts)
 TARGET_POSITION: Final =            Entry(0x607A, 0, 32)   # Target position (counts)
+HOME_OFFSET: Final =                Entry(0x607C, 0, 32)   # Home offset (counts): position actual value at home
+HOMING_METHOD: Final =              Entry(0x6098, 0, 8)    # Homing method (see HOMING_METHODS)
+HOMING_SPEED_SWITCH: Final =        Entry(0x6099, 1, 32)   # Homing speeds: during search for switch (counts/s)
+HOMING_SPEED_ZERO: Final =          Entry(0x6099, 2, 32)   # Homing speeds: during search for zero (counts/s)
+HOMING_ACCELERATION: Final =        Entry(0x609A, 0, 32)   # Homing acceleration (counts/s^2)
 INTERPOLATION_PERIOD_VALUE: Final = Entry(0x60C2, 1, 8)    # Interpolation time period value
 INTERPOLATION_PERIOD_INDEX: Final = Entry(0x60C2, 2, 8)    # Interpolation time index (10^i s)
 FOLLOWING_ERROR_ACTUAL: Final =     Entry(0x60F4, 0, 32)   # Following error actual value
@@ -105,6 +110,7 @@ ABORT_CONNECTION_QUICK_STOP: Final = 3
 DEVICE_PROFILE_DRIVES: Final = 402   # device type (0x1000) bits 0..15 of a CiA 402 drive
 
 # Modes of operation (0x6060); supported drive modes (0x6502) has bit (mode - 1) set
+MODE_HOMING: Final = 6
 MODE_CYCLIC_SYNCHRONOUS_POSITION: Final = 8
 FOLLOWING_ERROR_WINDOW_OFF: Final = 0xFFFFFFFF
 
@@ -131,6 +137,7 @@ CW_SWITCH_ON: Final = 0x0007
 CW_DISABLE_OPERATION: Final = 0x0007   # the same bits as switch on (transition 5)
 CW_ENABLE_OPERATION: Final = 0x000F
 CW_FAULT_RESET: Final = 0x0080         # acts on the rising edge of bit 7
+CW_HOMING_START: Final = 0x0010        # bit 4 in homing mode: its rising edge starts homing, 0 halts it
 
 #: Command of a controlword: (mask, value) over bits 7, 3, 2, 1, 0, as CiA 402 tabulates them.
 #: Bit 7 is in every mask, so a held fault reset bit is no command; its rising edge is.
@@ -173,6 +180,32 @@ SW_VOLTAGE_ENABLED: Final = 0x0010       # bit 4
 SW_REMOTE: Final = 0x0200                # bit 9: the controlword is obeyed
 SW_CSP_FOLLOWING: Final = 0x1000         # bit 12 in CSP: the drive follows the target
 SW_CSP_FOLLOWING_ERROR: Final = 0x2000   # bit 13 in CSP: following error
+SW_TARGET_REACHED: Final = 0x0400        # bit 10: in homing mode, homing finished, halted or not started
+SW_HOMING_ATTAINED: Final = 0x1000       # bit 12 in homing mode: homing completed, the position is referenced
+SW_HOMING_ERROR: Final = 0x2000          # bit 13 in homing mode: homing failed
+
+
+class HomingMethod(NamedTuple):
+    """What a CiA 402 homing method (0x6098) looks for: the home switch (+1 active on its
+    positive side, -1 on its negative side, 0 none), the direction in which the home point is
+    finally approached (0: no motion), and whether the home point is the next index pulse."""
+
+    switch: int
+    direction: int
+    index: bool
+
+
+#: The homing methods the controller and the simulated drive know (CiA 402 homing mode):
+#: 3..6 the index pulse beyond the home switch's edge, 19..22 the edge itself, 33/34 the
+#: next index pulse, 35 (its old number) and 37 the current position.
+HOMING_METHODS: Final = {
+    3: HomingMethod(+1, -1, True), 4: HomingMethod(+1, +1, True),
+    5: HomingMethod(-1, -1, True), 6: HomingMethod(-1, +1, True),
+    19: HomingMethod(+1, -1, False), 20: HomingMethod(+1, +1, False),
+    21: HomingMethod(-1, -1, False), 22: HomingMethod(-1, +1, False),
+    33: HomingMethod(0, -1, True), 34: HomingMethod(0, +1, True),
+    35: HomingMethod(0, 0, False), 37: HomingMethod(0, 0, False),
+}
 
 
 def state_of(statusword: int) -> str:

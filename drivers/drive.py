@@ -273,12 +273,17 @@ class Cia402Drive:
                 logger.info("drive %d: %s disabled", self.id, pdo.name)
         for entry, value in self.configuration:
             self.write(entry, value)
-        self.write(ds.MODES_OF_OPERATION, ds.MODE_CYCLIC_SYNCHRONOUS_POSITION)
+        self.set_mode(ds.MODE_CYCLIC_SYNCHRONOUS_POSITION)
+
+    def set_mode(self, mode: int) -> None:
+        """0x6060 = mode, then 0x6061 polled until it shows it, `mode_timeout` at most."""
+        self.write(ds.MODES_OF_OPERATION, mode)
         deadline = time.monotonic() + self.mode_timeout
-        while (mode := self.read(ds.MODES_OF_OPERATION_DISPLAY)) != ds.MODE_CYCLIC_SYNCHRONOUS_POSITION:
+        while (shown := self.read(ds.MODES_OF_OPERATION_DISPLAY)) != mode:
             if time.monotonic() > deadline:
+                name = "CSP" if mode == ds.MODE_CYCLIC_SYNCHRONOUS_POSITION else f"mode {mode}"
                 raise DriveError(self.id, self.known_state, f"modes of operation display (0x6061) is "
-                                 f"{mode}, not CSP, {self.mode_timeout:g} s after 0x6060 = 8")
+                                 f"{shown}, not {name}, {self.mode_timeout:g} s after 0x6060 = {mode}")
             time.sleep(0.002)
 
     def position(self) -> int:

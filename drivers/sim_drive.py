@@ -31,6 +31,13 @@ read by `eds.load`) and behaves as that drive does out of the box:
   - a heartbeat consumer (0x1016): once a consumed node's first heartbeat has come, a
     heartbeat overdue by its consumer time is EMCY 0x8130, the reaction of 0x6007 (fault
     by default: the drive leaves OPERATION ENABLED) and the NMT state of 0x1029;
+  - homing mode (6) for the methods of `cia402.HOMING_METHODS`: a rising edge of
+    controlword bit 4 in OPERATION ENABLED starts it, 0 halts it; the drive moves at the
+    speeds of 0x6099 (in time, not on SYNC) to the home switch's edge (`home_switch`, a
+    position in the counts of power-on), the index pulse (every `index_pitch` counts of
+    power-on) or nowhere (35, 37), and there its position actual value becomes the home
+    offset (0x607C); statusword bits 10, 12 and 13 say how it went. The drive is then
+    referenced until power-on or reset node (an incremental encoder's reference);
   - optionally, a FAULT at power-on (`power_on_fault`, an EMCY code), reset by a fault reset.
 
 Faults can be injected (`SimulatedDrives.inject`) until `recover`: 'following_error'
@@ -49,7 +56,9 @@ stays in QUICK STOP ACTIVE, quick stop option code 6); the fault reaction time (
 REACTION ACTIVE is passed through at once) and any brake; the following error time out
 (0x6066: the first cycle over the window faults); reactions to leaving NMT OPERATIONAL
 (the 402 state is kept); RTR and event-driven TPDOs (types 254 and 255 send nothing,
-inhibit time and event timer are stored only), type 0 TPDOs (sent on every SYNC), RPDO
+inhibit time and event timer are stored only), the homing moves' acceleration (0x609A
+only sets how far the drive overshoots a switch edge it must come back to) and any hard
+stop at the ends of the travel (homing runs until it finds what it looks for), type 0 TPDOs (sent on every SYNC), RPDO
 objects other than the controlword and the target position (ignored), SDO block transfer
 (canopen's server has none), LSS, the SYNC counter, 0x1006 (stored only), EMCY inhibit
 time and non-volatile storage. Positions survive a reset, like an absolute encoder's.
@@ -85,8 +94,10 @@ FAULTS = ('following_error', 'drive_fault', 'lost_heartbeat', 'silent', 'lost_em
 INJECTED_FAULT_CODE = ds.EMCY_CONTINUOUS_OVERCURRENT     # the EMCY of 'drive_fault'
 _POWERED = ('SWITCHED ON', 'OPERATION ENABLED', 'QUICK STOP ACTIVE')
 _IDLE_WAIT = 0.02     # s: longest the serving thread blocks, so that stop() is prompt
+_HOMING_TICK = 0.002  # s: how often a homing drive's position moves on
 _EXTENDED_FRAME = 1 << 29          # PDO COB-ID bit 29: a 29-bit identifier
 _CAN_ID = 0x7FF
+DEFAULT_INDEX_PITCH = 1_000_000    # counts between two index pulses of a simulated encoder
 
 
 class _Pdo:
@@ -174,8 +185,12 @@ class SimulatedDrive:
     """
 
     def __init__(self, network: canopen.Network, node_id: int, eds_path: str | Path,
-                 position: int, time_constant: float, mode_switch_delay: float = 0.0):
+                 position: int, time_constant: float, mode_switch_delay: float = 0.0,
+                 home_switch: int | None = None, index_pitch: int | None = None):
         self.id = node_id
+        self.home_switch = home_switch         # counts of power-on: the home switch's edge
+        self.index_pitch = index_pitch         # counts between index pulses (one at 0 of power-on)
+        self.shift = 0.0                       # counts: position actual value - counts of power-on
         self.node = network.create_node(node_id, eds.load(eds_path, node_id))
         # The simulation produces the heartbeat itself (see SimulatedDrives); canopen's
         # NmtSlave would start a second producer, in a thread of its own, on 0x1017 writes.
@@ -328,10 +343,77 @@ class SimulatedDrive:
     # ------------------------------------------------------------ CiA 402
     def _command(self, controlword: int) -> None:
         command = ds.command_of(controlword, self.controlword)
-        self.controlword = controlword
+        previous, self.controlword = self.controlword, controlword
         state = ds.TRANSITIONS.get((self.state, command))
         if state is not None:
             self._enter(state)
+        if self.state == 'OPERATION ENABLED' and self.mode == ds.MODE_HOMING:
+            if controlword & ds.CW_HOMING_START and not previous & ds.CW_HOMING_START:
+                self._start_homing()
+            elif not controlword & ds.CW_HOMING_START and self.homing is not None:
+                self.homing = None                       # halted: homing interrupted
+                self._update_statusword()
+
+    # ------------------------------------------------------------ homing
+    def _start_homing(self) -> None:
+        """Plan the homing method's moves (0x6098, 0x6099, 0x609A); a method the simulation
+        cannot do here (unknown, no switch or index, a speed of 0) is a homing error."""
+        method = ds.HOMING_METHODS.get(self._value(ds.HOMING_METHOD, 0))
+        fast, slow = self._value(ds.HOMING_SPEED_SWITCH, 0), self._value(ds.HOMING_SPEED_ZERO, 0)
+        acceleration = self._value(ds.HOMING_ACCELERATION, 0)
+        self.referenced = self.homing_error = False
+        moves: list[tuple[float, float]] = []
+        at = self.position
+        if method is None or (method.direction and not (fast if method.switch else slow) > 0):
+            method = None
+        elif method.switch:
+            if self.home_switch is None or not slow > 0 or not acceleration > 0:
+                method = None
+            else:
+                edge = self.home_switch + self.shift
+                if (at - edge) * method.direction < 0:      # before the edge: straight to it
+                    moves.append((edge, fast))
+                else:                                       # past it: over it, then back slowly
+                    overshoot = max(fast * fast / (2.0 * acceleration), 1.0)
+                    moves += [(edge - method.direction * overshoot, fast), (edge, slow)]
+                at = edge
+        if method is not None and method.index:
+            if not self.index_pitch:
+                method = None
+            else:
+                pulses = (at - self.shift) / self.index_pitch
+                pulse = math.floor(pulses) + 1 if method.direction > 0 else math.ceil(pulses) - 1
+                moves.append((pulse * self.index_pitch + self.shift, slow))
+        if method is None:
+            self.homing_error = True
+            logger.warning("drive %d: homing method %s cannot be done here", self.id, self._value(ds.HOMING_METHOD))
+        else:
+            self.homing, self._homing_at = moves, time.monotonic()
+            self.advance_homing(self._homing_at)
+        self._update_statusword()
+
+    def advance_homing(self, now: float) -> None:
+        """Move on along the homing moves at their speeds; at their end, the home offset."""
+        budget, self._homing_at = now - self._homing_at, now
+        while self.homing and budget > 0 and 'following_error' not in self.faults:
+            target, speed = self.homing[0]
+            distance = abs(target - self.position)
+            if distance <= speed * budget:
+                self.position = float(target)
+                budget -= distance / speed
+                self.homing.pop(0)
+            else:
+                self.position += math.copysign(speed * budget, target - self.position)
+                budget = 0.0
+        if self.homing == []:
+            offset = self._value(ds.HOME_OFFSET, 0)
+            self.shift += offset - self.position
+            self.position = float(offset)
+            self.sampled = self.target = offset
+            self.demand = self.position
+            self.homing, self.referenced = None, True
+            logger.info("drive %d: homed, position %d counts", self.id, offset)
+        self._update_statusword()
 
     def _enter(self, state: str) -> None:
         reset = self.state == 'FAULT' and state == 'SWITCH ON DISABLED'     # 15: fault reset
@@ -340,6 +422,8 @@ class SimulatedDrive:
             self.following_error = False
             self._emcy(ds.EMCY_NO_ERROR)
         self.state = state
+        if state != 'OPERATION ENABLED':
+            self.homing = None                # leaving it interrupts homing
         self.demand = self.position           # enabling holds the position; so does stopping
         self._update_statusword()
         if reset:
@@ -372,7 +456,11 @@ class SimulatedDrive:
 
     def _update_statusword(self) -> None:
         csp = self.mode == ds.MODE_CYCLIC_SYNCHRONOUS_POSITION
+        homing = self.mode == ds.MODE_HOMING
         self.statusword = (ds.SW_STATES[self.state][1] | ds.SW_REMOTE
+                           | (ds.SW_TARGET_REACHED if homing and self.homing is None else 0)
+                           | (ds.SW_HOMING_ATTAINED if homing and self.homing is None and self.referenced else 0)
+                           | (ds.SW_HOMING_ERROR if homing and self.homing_error else 0)
                            | (ds.SW_VOLTAGE_ENABLED if self.state in _POWERED else 0)
                            | (ds.SW_CSP_FOLLOWING if csp and self.state == 'OPERATION ENABLED' else 0)
                            | (ds.SW_CSP_FOLLOWING_ERROR if self.following_error else 0)
@@ -399,6 +487,9 @@ class SimulatedDrive:
         self._load_consumers()
         if not application:
             return
+        self.homing: list[tuple[float, float]] | None = None   # (position, speed) still to go
+        self.homing_error = False
+        self.referenced = False
         self.following_error = False
         self.error_code = self.error_register = 0
         self.controlword = 0
@@ -520,12 +611,17 @@ class SimulatedDrives:
     def __init__(self, interface: str, channel: str, node_ids: Sequence[int], *,
                  positions: Sequence[int] | None = None, time_constant: float = 0.001,
                  eds: str | Path | Sequence[str | Path] = EDS_PATH, mode_switch_delay: float = 0.0,
-                 power_on_fault: int | None = None, **bus_options):
+                 power_on_fault: int | None = None, home_switches: Sequence[int | None] | None = None,
+                 index_pitch: int | None = DEFAULT_INDEX_PITCH, **bus_options):
         """positions: each node's position actual value at power-on (counts, default 0);
         eds: one file for all nodes or one per node; power_on_fault: an EMCY code to power
-        up in FAULT with (reset by a fault reset)."""
+        up in FAULT with (reset by a fault reset); home_switches: each node's home switch
+        edge in counts of power-on (default 0, None: no switch); index_pitch: counts between
+        index pulses, for every node (None: no index pulse)."""
         if positions is not None and len(positions) != len(node_ids):
             raise ValueError(f"{len(positions)} positions for {len(node_ids)} nodes")
+        if home_switches is not None and len(home_switches) != len(node_ids):
+            raise ValueError(f"{len(home_switches)} home switches for {len(node_ids)} nodes")
         if not time_constant > 0:
             raise ValueError(f"time constant must be > 0 s, got {time_constant!r}")
         files = [eds] * len(node_ids) if isinstance(eds, (str, Path)) else list(eds)
@@ -539,6 +635,8 @@ class SimulatedDrives:
         self.eds = tuple(files)
         self.mode_switch_delay = mode_switch_delay
         self.power_on_fault = power_on_fault
+        self.home_switches = tuple(home_switches) if home_switches is not None else (0,) * len(node_ids)
+        self.index_pitch = index_pitch
         self.bus_options = bus_options
         self.drives: dict[int, SimulatedDrive] = {}
         self.failure: BaseException | None = None   # what stopped the serving thread
@@ -550,8 +648,9 @@ class SimulatedDrives:
     def start(self) -> SimulatedDrives:
         self._bus = can.Bus(interface=self.interface, channel=self.channel, **self.bus_options)
         network = canopen.Network(self._bus)            # for canopen's SDO server
-        self.drives = {n: SimulatedDrive(network, n, f, p, self.time_constant, self.mode_switch_delay)
-                       for n, p, f in zip(self.node_ids, self.positions, self.eds)}
+        self.drives = {n: SimulatedDrive(network, n, f, p, self.time_constant, self.mode_switch_delay,
+                                         switch, self.index_pitch)
+                       for n, p, f, switch in zip(self.node_ids, self.positions, self.eds, self.home_switches)}
         self._dispatch = {frames.NMT: self._on_nmt, frames.SYNC: self._on_sync}
         for drive in self.drives.values():
             self._dispatch[frames.SDO_REQUEST + drive.id] = drive.on_sdo
@@ -628,7 +727,8 @@ class SimulatedDrives:
         try:
             while not self._stopping.is_set():
                 wait = min(min(d.next_heartbeat, d.next_deadline) for d in drives) - time.monotonic()
-                msg = recv(min(max(wait, 0.0), _IDLE_WAIT))
+                homing = any(d.homing is not None for d in drives)
+                msg = recv(min(max(wait, 0.0), _HOMING_TICK if homing else _IDLE_WAIT))
                 with self._lock:
                     if msg is not None and not msg.is_remote_frame:
                         dispatch.get(msg.arbitration_id, other)(msg)
@@ -638,6 +738,8 @@ class SimulatedDrives:
                             drive.beat(now)
                         if now > drive.next_deadline:
                             drive.check_consumers(now)
+                        if drive.homing is not None:
+                            drive.advance_homing(now)
         except Exception as exc:       # a bug or a dead bus: stop serving, visibly
             logger.exception("simulated drives stopped")
             self.failure = exc
