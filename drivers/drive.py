@@ -210,6 +210,12 @@ class Cia402Drive:
         """NMT enter pre-operational: PDOs stop, SDO still answers."""
         self._nmt(ds.NMT_ENTER_PRE_OPERATIONAL)
 
+    def release_watchdog(self) -> None:
+        """Stop consuming the controller's heartbeat (0x1016:1 = 0), where it was asked to: a
+        disabled drive the controller leaves on purpose has nothing to fault for."""
+        if any(e == ds.CONSUMER_HEARTBEAT_TIME for e, _ in self.configuration):
+            self.write(ds.CONSUMER_HEARTBEAT_TIME, 0)
+
     def _nmt(self, command: int) -> None:
         try:
             self.node.nmt.send_command(command)
@@ -477,9 +483,10 @@ class DriveGroup:
         return positions
 
     def bring_down(self) -> None:
-        """Every drive to SWITCH ON DISABLED, then NMT pre-operational; the first error raised."""
+        """Every drive to SWITCH ON DISABLED, then NMT pre-operational, then its watchdog of the
+        controller released (the controller's heartbeat stops when it closes); the first error raised."""
         self.faults.disarm()
-        self._each(Cia402Drive.disable, Cia402Drive.enter_pre_operational)
+        self._each(Cia402Drive.disable, Cia402Drive.enter_pre_operational, Cia402Drive.release_watchdog)
 
     def quick_stop(self) -> None:
         """Quick stop every drive by SDO (stop sending enabling RPDOs first)."""

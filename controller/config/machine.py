@@ -20,6 +20,7 @@ from orthoglide.config.limits import MAX_FILE_BYTES, MIN_CYCLE_TIME
 from orthoglide.config.yamlfile import ConfigError, Section, load_section
 from orthoglide.drivers import EDS_PATH, cia402
 from orthoglide.drivers import eds as edsfile
+from orthoglide.drivers import homing as drive_homing
 from orthoglide.drivers.drive import NMT_RESETS, DriveError, csp_layouts, watchdog_configuration
 from orthoglide.drivers.feedback import HEARTBEAT_TIMEOUT_PERIODS
 from orthoglide.drivers.scaling import ScalingError, to_counts
@@ -65,6 +66,16 @@ class Joint:
 
 
 @dataclass(frozen=True)
+class Homing:
+    """How a drive with an incremental encoder is referenced (CiA 402 homing mode), in metres."""
+
+    method: int                      # 0x6098, one of cia402.HOMING_METHODS
+    position: float                  # m: the joint's position at the home point (0x607C, as counts)
+    speeds: tuple[float, float]      # m/s: search for the switch, search for zero (0x6099)
+    acceleration: float              # m/s^2 (0x609A)
+
+
+@dataclass(frozen=True)
 class Drive:
     """How one axis is reached on the bus and how metres become drive counts."""
 
@@ -78,6 +89,7 @@ class Drive:
     fatal_status_mask: int = 0   # statusword bits that stop the job when the drive sets them
     rpdo_bytes: int = 6      # RPDO1 (controlword, target position) and TPDO1 (statusword,
     tpdo_bytes: int = 6      # position actual value) payloads, as the drive's EDS types them
+    homing: Homing | None = None   # None: `homing: absolute`, the position is trusted as it is
 
 
 @dataclass(frozen=True)
@@ -125,6 +137,7 @@ class Machine:
     bus: Bus
     motion: Motion
     home: np.ndarray | None = None   # (3,) m: where the machine rests between jobs, if known
+    homing_order: tuple[str, ...] = ()   # the joints that need homing, in the order they home
 
     @property
     def lower(self) -> np.ndarray:
@@ -202,13 +215,14 @@ def _joints(root: Section) -> tuple[Joint, ...]:
     return tuple(result)
 
 
-def _drives(root: Section) -> tuple[Drive, ...]:
+def _drives(root: Section, joints: tuple[Joint, ...]) -> tuple[Drive, ...]:
     drives = root.section("drives")
     result = []
-    for name in JOINT_NAMES:
+    for name, joint in zip(JOINT_NAMES, joints):
         d = drives.section(name)
         node_id = d.integer("node_id", min=1, max=127)
         eds, rpdo_bytes, tpdo_bytes = _eds(d, node_id)
+        homing = _homing(d, joint, node_id, eds)
         result.append(Drive(
             name,
             node_id,
@@ -216,7 +230,7 @@ def _drives(root: Section) -> tuple[Drive, ...]:
             _sign(d),
             d.number("offset", 0.0, unit="m"),
             d.number("following_error", above=0.0, unit="m"),
-            eds, _fatal_status_mask(d), rpdo_bytes, tpdo_bytes,
+            eds, _fatal_status_mask(d), rpdo_bytes, tpdo_bytes, homing,
         ))
         d.done()
     for key in drives.data:
@@ -251,6 +265,66 @@ def _fatal_status_mask(section: Section) -> int:
                                 f"{', '.join(map(str, FATAL_STATUS_BITS))} (the state and bit 13 are always checked)")
         mask |= 1 << bit
     return mask
+
+
+def _homing(section: Section, joint: Joint, node_id: int, eds: str) -> Homing | None:
+    """`homing: absolute` (the default) or `{method, position, speeds, acceleration}`, each
+    within the joint's travel and limits, on a drive whose EDS has homing mode."""
+    value = section.raw("homing", "absolute")
+    if value == "absolute":
+        return None
+    if not isinstance(value, dict):
+        raise section.error("homing", "must be `absolute` or {method, position, speeds, acceleration}, "
+                            f"got {value!r}")
+    h = section.section("homing")
+    method = h.integer("method")
+    if method not in cia402.HOMING_METHODS:
+        raise h.error("method", f"{method} is not a homing method the controller knows: "
+                      f"{', '.join(map(str, cia402.HOMING_METHODS))} (or give `homing: absolute`)")
+    position = h.number("position", unit="m")
+    if not joint.min <= position <= joint.max:
+        raise h.error("position", f"{position:g} m is outside the travel of {joint.name} "
+                      f"{joint.min:g}..{joint.max:g} m: the home point is on the axis")
+    speeds = h.vector("speeds", 2, check=lambda i, v: None if 0 < v <= joint.max_velocity else
+                      f"item {i + 1} must be > 0 and at most max_velocity ({joint.max_velocity:g} m/s), got {v:g}")
+    acceleration = h.number("acceleration", above=0.0, max=joint.max_acceleration, unit="m/s^2")
+    try:
+        drive_homing.check_objects(_object_dictionary(*_version(eds)), node_id, Path(eds).name)
+    except DriveError as exc:
+        raise section.error("homing", f"drive {node_id} cannot home: {exc.detail}") from None
+    h.done()
+    return Homing(method, position, (speeds[0], speeds[1]), acceleration)
+
+
+def _version(path: str) -> tuple[str, int, int]:
+    info = os.stat(path)
+    return path, info.st_mtime_ns, info.st_size
+
+
+def _homing_order(root: Section, drives: tuple[Drive, ...]) -> tuple[str, ...]:
+    """`homing_order: [slider_a, slider_b, table]`: every drive that homes, once, in the order
+    that keeps the table and the sliders clear of each other; required when one homes."""
+    homed = [d.name for d in drives if d.homing is not None]
+    if "homing_order" not in root:
+        if homed:
+            raise root.error("drives", f"{', '.join(homed)} home{'s' if len(homed) == 1 else ''}: give "
+                             "homing_order, the order in which the axes home (e.g. [slider_a, slider_b, table])")
+        root.raw("homing_order", None)
+        return ()
+    order = root.raw("homing_order")
+    if not isinstance(order, list) or not all(isinstance(n, str) for n in order):
+        raise root.error("homing_order", "must be a list of joint names, e.g. [slider_a, slider_b, table]")
+    for name in order:
+        if name not in JOINT_NAMES:
+            raise root.error("homing_order", f"unknown joint '{name}': the joints are {', '.join(JOINT_NAMES)}")
+        if order.count(name) > 1:
+            raise root.error("homing_order", f"{name} is listed twice")
+        if name not in homed:
+            raise root.error("homing_order", f"{name} has no homing (it is absolute): nothing to home")
+    missing = [n for n in homed if n not in order]
+    if missing:
+        raise root.error("homing_order", f"{', '.join(missing)} must home too: list every drive with homing")
+    return tuple(order)
 
 
 def _eds(section: Section, node_id: int) -> tuple[str, int, int]:
@@ -397,9 +471,9 @@ def load_machine(path: str | Path) -> Machine:
     """Read and check a machine file; raises `ConfigError` naming file, line and key."""
     root = load_section(path)
     joints = _joints(root)
-    drives = _drives(root)
+    drives = _drives(root, joints)
     machine = Machine(str(path), _geometry(root), joints, drives, _bus(root, drives), _motion(root),
-                      _home(root, joints))
+                      _home(root, joints), _homing_order(root, drives))
     _check_encoding(root, machine)
     root.done()
     return machine
@@ -442,4 +516,4 @@ def _home(root: Section, joints: tuple[Joint, ...]) -> np.ndarray | None:
     return None if home is None else np.array(home)
 
 
-__all__ = ["Machine", "Joint", "Drive", "Bus", "Motion", "JOINT_NAMES", "load_machine", "ConfigError"]
+__all__ = ["Machine", "Joint", "Drive", "Homing", "Bus", "Motion", "JOINT_NAMES", "load_machine", "ConfigError"]

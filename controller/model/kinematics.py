@@ -239,6 +239,19 @@ def assembly_mode(geometry: Geometry, r_c: np.ndarray, rho: np.ndarray) -> np.nd
     return np.sign(e_a[..., 0] * e_b[..., 1] - e_a[..., 1] * e_b[..., 0]).astype(int)
 
 
+def joint_assembly_mode(geometry: Geometry, rho: np.ndarray) -> int:
+    """The assembly mode of joint positions (N, 3) alone: the one whose tool point gives the
+    joints back in the machine's working mode, at most of them (1 on a tie)."""
+    rho = np.atleast_2d(rho)
+    rho = rho[np.isfinite(rho).all(axis=1)]
+    agree = []
+    for sign in (1, -1):
+        tool = forward(geometry, rho, sign)
+        back = inverse(geometry, tool, rho[:, 0])
+        agree.append(int(np.count_nonzero(np.abs(back - rho).max(axis=1) < 1e-7)))
+    return 1 if agree[0] >= agree[1] else -1
+
+
 def least_norm_table_rate(geometry: Geometry, r_c, rho1: float, tangent) -> float:
     """d rho1/ds of the least-norm motion rho' = J^+ r_c' for one pose, in plain floats.
 

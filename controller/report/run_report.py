@@ -164,17 +164,6 @@ class RunAnalysis:
         return self.lateness_us > self.late_threshold_us
 
 
-def plan_assembly(geometry: kin.Geometry, rho: np.ndarray) -> int:
-    """The assembly mode of commanded joints: the one whose tool point gives the joints back."""
-    rho = rho[np.isfinite(rho).all(axis=1)]
-    agree = []
-    for sign in (1, -1):
-        tool = kin.forward(geometry, rho, sign)
-        back = kin.inverse(geometry, tool, rho[:, 0])
-        agree.append(int(np.count_nonzero(np.abs(back - rho).max(axis=1) < 1e-7)))
-    return 1 if agree[0] >= agree[1] else -1
-
-
 def analyse(record: RunRecord, machine: Machine) -> RunAnalysis | None:
     """What the figures draw; None when no cycle was logged."""
     if not record.cycles:
@@ -186,7 +175,7 @@ def analyse(record: RunRecord, machine: Machine) -> RunAnalysis | None:
     gaps = np.diff(grid, prepend=grid[0] - 1) - 1
     missed_rows = np.flatnonzero(gaps > 0)
     geometry = machine.geometry
-    assembly = plan_assembly(geometry, commanded)
+    assembly = kin.joint_assembly_mode(geometry, commanded)
     tool_commanded = kin.forward(geometry, commanded, assembly)
     planned = None
     if record.setpoints is not None:

@@ -91,10 +91,10 @@ def bus_load_fact(machine: Machine, frames) -> str:
             f"(ceiling {machine.bus.load_ceiling * 100:g} %), heartbeats included")
 
 
-def bus_load(job: Job, frames=None) -> float:
+def bus_load(machine: Machine, frames=None) -> float:
     """The worst-case load of the cyclic frames (default: `cyclic_frames`); `BusLoadError` above the ceiling."""
-    bus, cycle = job.machine.bus, job.machine.motion.cycle_time
-    return check_load(cyclic_frames(job.machine) if frames is None else frames, bus.bitrate, cycle, bus.load_ceiling)
+    bus, cycle = machine.bus, machine.motion.cycle_time
+    return check_load(cyclic_frames(machine) if frames is None else frames, bus.bitrate, cycle, bus.load_ceiling)
 
 
 def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None) -> PreflightReport:
@@ -138,7 +138,7 @@ def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None)
                            f"{bus.controller_heartbeat_period:g} s)" if bus.controller_node_id is not None else
                "none: bus.controller_node_id is not set, a drive holds its last target if the controller dies")
     try:
-        bus_load(job, frames)
+        bus_load(machine, frames)
     except BusLoadError as exc:
         report.problems.append(str(exc))
     return report

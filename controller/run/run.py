@@ -32,6 +32,8 @@ import numpy as np
 
 from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
+from orthoglide.drivers import cia402 as ds
+from orthoglide.drivers import homing
 from orthoglide.drivers.drive import DriveError, DriveGroup
 from orthoglide.drivers.sim_drive import SimulatedDrives
 from orthoglide.drivers.busload import BusLoadError
@@ -91,35 +93,52 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     if not report.ok:
         raise RunRefused("; ".join(report.problems))
     plan = report.plan
+
+    def from_drives(pose: np.ndarray) -> tuple[sp.Setpoints, np.ndarray]:
+        again = check_job(job, pose, plan)                        # 3: from where the drives are
+        if not again.ok:
+            raise RunRefused("; ".join(again.problems))
+        return again.stream, again.validation.targets
+
+    return run_stream(machine, from_drives, interface=interface, channel=channel, log_dir=log_dir,
+                      capacity=_capacity(job, plan), summary={"job": str(Path(job.file).resolve())},
+                      power_on=machine.home if machine.home is not None else plan.rho[0],
+                      progress=progress, realtime=realtime, simulated=simulated)
+
+
+#: From the drives' actual pose (m): the validated stream and its targets in counts, or `RunRefused`.
+StreamFrom = Callable[[np.ndarray], tuple[sp.Setpoints, np.ndarray]]
+
+
+def run_stream(machine: Machine, stream_from: StreamFrom, *, interface: str, channel: str, log_dir: str | Path,
+               capacity: int, summary: dict, power_on: np.ndarray, progress: Progress | None = None,
+               realtime: bool = True, simulated: SimulatedDrives | None = None) -> RunResult:
+    """Steps 2 to 5 for any stream (a job's, a move's): the drives configured, every axis that
+    needs homing referenced, `stream_from` the drives' pose, its first targets those positions,
+    then enable, loop, bring down. `summary` starts the run's summary; `capacity` is the log's
+    rows; simulated drives on the virtual bus power up at `power_on` (m).
+    """
     stop = StopRequest()
     log_dir = Path(log_dir)
-    records = CycleRecords(_capacity(job, plan))
+    records = CycleRecords(capacity)
     with ExitStack() as stack:
         runlog = RunLog(log_dir, records, on_failure=stop)      # a log that cannot be written stops the job
         arguments = bus_arguments(machine, interface, channel)
-        summary = {"job": str(Path(job.file).resolve()), "machine": str(Path(machine.file).resolve()),
-                   "bus": arguments,
+        summary = {**summary, "machine": str(Path(machine.file).resolve()), "bus": arguments,
                    "outcome": Outcome.REFUSED.value, "reason": "the run did not start"}
         stack.callback(lambda: runlog.close(summary))
         if interface == "virtual" and simulated is None:
             drives = SimulatedDrives(interface, channel, [d.node_id for d in machine.drives],
-                                     positions=home_counts_of(machine, machine.home if machine.home is not None
-                                                              else plan.rho[0]), eds=[d.eds for d in machine.drives])
+                                     positions=home_counts_of(machine, power_on), eds=[d.eds for d in machine.drives])
             drives.start()
             stack.callback(drives.stop)
         bus = runlog.start_capture(open_bus(arguments), channel)     # bus.log from this connection
         stack.callback(bus.shutdown)
-        group = DriveGroup(bus, [d.node_id for d in machine.drives], cycle_time=machine.motion.cycle_time,
-                           heartbeat_period=machine.bus.heartbeat_period,
-                           following_error_windows=[int(round(d.following_error * d.counts_per_meter))
-                                                    for d in machine.drives],
-                           eds=[d.eds for d in machine.drives], nmt_reset=machine.bus.nmt_reset,
-                           controller_node_id=machine.bus.controller_node_id,
-                           controller_heartbeat_period=machine.bus.controller_heartbeat_period)
+        group = drive_group(machine, bus)
         frames = group.frames_per_cycle()                   # the figure `check` gave, from the drives' EDS
         summary["bus_load"] = bus_load_fact(machine, frames)
         try:
-            bus_load(job, frames)
+            bus_load(machine, frames)
         except BusLoadError as exc:
             raise RunRefused(str(exc)) from None
         stack.enter_context(group)
@@ -128,16 +147,27 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         except DriveError as exc:
             summary.update(outcome=Outcome.FAULT.value, reason=str(exc))
             raise RunFailed(str(exc)) from None
+        try:
+            unreferenced = not_referenced(machine, group)
+        except DriveError as exc:
+            summary.update(outcome=Outcome.FAULT.value, reason=str(exc))
+            _stop_all(group)
+            raise RunFailed(str(exc)) from None
         pose = decode(machine, counts[None])[0]
         summary["start_pose"] = pose
-        report = check_job(job, pose, plan)                       # 3: from where the drives are
-        if not report.ok or np.any(report.validation.targets[0] != counts):
-            problems = report.problems or [f"first targets {report.validation.targets[0].tolist()} differ from "
-                                           f"the drives' positions {counts.tolist()}"]
-            summary.update(reason=f"refused from the drives' positions: {'; '.join(problems)}")
+        try:
+            if unreferenced:
+                raise RunRefused(f"{', '.join(unreferenced)} not referenced: home "
+                                 f"{'it' if len(unreferenced) == 1 else 'them'} first (orthoglide home "
+                                 f"{' '.join(unreferenced)})")
+            stream, targets = stream_from(pose)                   # 3: from where the drives are
+            if np.any(targets[0] != counts):
+                raise RunRefused(f"first targets {targets[0].tolist()} differ from "
+                                 f"the drives' positions {counts.tolist()}")
+        except RunRefused as exc:
+            summary.update(reason=f"refused from the drives' positions: {exc}")
             group.bring_down()
-            raise RunRefused(f"from the drives' positions: {'; '.join(problems)}")
-        stream, targets = report.stream, report.validation.targets
+            raise RunRefused(f"from the drives' positions: {exc}") from None
         runlog.write_setpoints(stream.t, stream.position, targets)
         summary["tool_events"] = _tool_events(stream)             # logged only: no outputs are wired yet
         runlog.start()                                            # feedback flushed as it comes
@@ -173,6 +203,25 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     if result.outcome is Outcome.FAULT:
         raise RunFailed(result.reason)
     return RunResult(result, stream, log_dir, stop.signal)
+
+
+def drive_group(machine: Machine, bus: can.BusABC, watchdog: bool = True) -> DriveGroup:
+    """The machine's drives on `bus`, as the machine file configures them (without `watchdog`:
+    no controller heartbeat, for what only reads and resets and may end at any time)."""
+    return DriveGroup(bus, [d.node_id for d in machine.drives], cycle_time=machine.motion.cycle_time,
+                      heartbeat_period=machine.bus.heartbeat_period,
+                      following_error_windows=[int(round(d.following_error * d.counts_per_meter))
+                                               for d in machine.drives],
+                      eds=[d.eds for d in machine.drives], nmt_reset=machine.bus.nmt_reset,
+                      controller_node_id=machine.bus.controller_node_id if watchdog else None,
+                      controller_heartbeat_period=machine.bus.controller_heartbeat_period)
+
+
+def not_referenced(machine: Machine, group: DriveGroup) -> list[str]:
+    """The joints that need homing and whose drive does not say it is referenced (configured, disabled
+    drives, left in CSP)."""
+    return [d.name for d, drive in zip(machine.drives, group.drives)
+            if d.homing is not None and not homing.attained(drive, restore=ds.MODE_CYCLIC_SYNCHRONOUS_POSITION)]
 
 
 def _tool_events(stream: sp.Setpoints) -> list[dict]:
