@@ -187,29 +187,12 @@ def cmd_bench(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from datetime import datetime
-
     from orthoglide.run.run import run_job
     from orthoglide.servo.loop import Outcome
-    from orthoglide.servo.runlog import holds_run_log, new_run_directory
 
     job = _job(args)
-    bus = job.machine.bus
-    interface = _interface(args.bus) or bus.interface
-    channel = args.channel or (bus.channel if interface == bus.interface else "vcan0")
-    args.bus_name = f"--bus {interface} --channel {channel}"
-    if args.log:
-        log_dir = Path(args.log)
-        if holds_run_log(log_dir) and not args.overwrite:
-            raise UserError(f"--log {log_dir}: holds a run log already (give --overwrite to replace it)")
-    try:
-        if args.log:
-            log_dir.mkdir(parents=True, exist_ok=True)
-        else:
-            log_dir = new_run_directory("runs", datetime.now().strftime("%Y%m%d-%H%M%S"))
-    except OSError as exc:
-        raise UserError(f"--log {exc.filename}: cannot make the run log directory: {exc.strerror}") from None
-    args.log_dir = log_dir
+    interface, channel = _bus_of(args, job.machine)
+    log_dir = _run_log_dir(args)
     cycle = job.machine.motion.cycle_time
     tty = sys.stderr.isatty()
     last = [0.0]
@@ -242,6 +225,36 @@ def cmd_run(args) -> int:
     if loop.outcome is Outcome.STOPPED:
         return EXIT_SIGTERM if result.stop_signal == signal.SIGTERM else EXIT_SIGINT
     return 0
+
+
+def _bus_of(args, machine) -> tuple[str, str | int]:
+    """--bus and --channel over the machine file's bus (another interface defaults to vcan0)."""
+    bus = machine.bus
+    interface = _interface(args.bus) or bus.interface
+    channel = args.channel or (bus.channel if interface == bus.interface else "vcan0")
+    args.bus_name = f"--bus {interface} --channel {channel}"
+    return interface, channel
+
+
+def _run_log_dir(args) -> Path:
+    """--log (refused if it holds a run log, unless --overwrite), else a new runs/DATE-TIME."""
+    from datetime import datetime
+
+    from orthoglide.servo.runlog import holds_run_log, new_run_directory
+
+    if args.log:
+        log_dir = Path(args.log)
+        if holds_run_log(log_dir) and not args.overwrite:
+            raise UserError(f"--log {log_dir}: holds a run log already (give --overwrite to replace it)")
+    try:
+        if args.log:
+            log_dir.mkdir(parents=True, exist_ok=True)
+        else:
+            log_dir = new_run_directory("runs", datetime.now().strftime("%Y%m%d-%H%M%S"))
+    except OSError as exc:
+        raise UserError(f"--log {exc.filename}: cannot make the run log directory: {exc.strerror}") from None
+    args.log_dir = log_dir
+    return log_dir
 
 
 def _interface(name: str | None) -> str | None:
@@ -416,6 +429,140 @@ def cmd_report(args) -> int:
     return 0
 
 
+def _machine(args):
+    from orthoglide.config.machine import load_machine
+
+    return load_machine(job_path(args.machine))
+
+
+def _print_status(machine, status) -> None:
+    from orthoglide.run.operate import error_name
+
+    print(f"{'joint':<9} {'node':>4}  {'NMT':<16} {'CiA 402 state':<22} {'mode':>4}  {'counts':>11}  "
+          f"{'position':>11}  {'referenced':<10}  error")
+    for d in status.drives:
+        error = ("none" if not d.error_register and not d.error_code else
+                 f"register 0x{d.error_register or 0:02X}, last {error_name(d.error_code)}")
+        print(f"{d.joint:<9} {d.node_id:>4}  {d.nmt or 'no heartbeat':<16} {d.state:<22} "
+              f"{'-' if d.mode is None else d.mode:>4}  {'-' if d.counts is None else d.counts:>11}  "
+              f"{'-' if d.position is None else f'{d.position:.6f} m':>11}  {d.referenced:<10}  {error}")
+    if status.tool is None:
+        print("tool: unknown (a drive did not give its position, or the links cannot meet there)")
+    else:
+        print(f"tool ({status.tool[0]:.6f}, {status.tool[1]:.6f}) m on the table, assembly mode {status.assembly:+d}, "
+              f"kappa {status.kappa:.4f}, singularity distances parallel {status.parallel:.4f} serial "
+              f"{status.serial:.4f} (margin {machine.motion.singularity_margin:g})")
+
+
+def cmd_status(args) -> int:
+    import json
+    import time
+
+    from orthoglide.run.operate import read_status
+
+    machine = _machine(args)
+    interface, channel = _bus_of(args, machine)
+    try:
+        while True:
+            status = read_status(machine, interface=interface, channel=channel)
+            if args.json:
+                print(json.dumps(status.as_dict()), flush=True)
+            else:
+                if args.watch and sys.stdout.isatty():
+                    print("\x1b[H\x1b[2J", end="")
+                print(f"{machine.file}: {interface} bus '{channel}'")
+                _print_status(machine, status)
+                sys.stdout.flush()
+            if not args.watch:
+                return 0
+            time.sleep(args.watch)
+    except KeyboardInterrupt:
+        if args.watch:
+            return 0
+        raise
+
+
+def cmd_home(args) -> int:
+    from orthoglide.run.operate import home_axes
+
+    machine = _machine(args)
+    interface, channel = _bus_of(args, machine)
+    log_dir = _run_log_dir(args) if args.log else None
+
+    def homed(h):
+        print(f"{h.joint} homed: {h.counts} counts = {h.position:.6f} m", flush=True)
+
+    home_axes(machine, args.axes, interface=interface, channel=channel, log_dir=log_dir, on_homed=homed)
+    if log_dir is not None:
+        print(f"log: {log_dir}")
+    return 0
+
+
+def _moved(args, machine, what, target_of) -> int:
+    from orthoglide.model import kinematics as kin
+    from orthoglide.run.operate import move_to
+    from orthoglide.servo.loop import Outcome
+
+    interface, channel = _bus_of(args, machine)
+    log_dir = _run_log_dir(args)
+    result = move_to(machine, target_of, interface=interface, channel=channel, log_dir=log_dir, what=what,
+                     realtime=not args.no_realtime)
+    loop = result.loop
+    end = result.stream.position[-1]
+    print(f"{loop.outcome}: " + ("the move ran to its end" if loop.outcome is Outcome.COMPLETED else loop.reason))
+    print(f"to joints ({', '.join(f'{x:.6f}' for x in end)}) m, tool "
+          f"({', '.join(f'{x:.6f}' for x in result.stream.plan.xy[-1])}) m on the table, in "
+          f"{(len(result.stream.position) - 1) * machine.motion.cycle_time:.3f} s")
+    print("worst following error: " + ", ".join(f"{j.name} {1e3 * e:.3f} mm"
+                                                 for j, e in zip(machine.joints, loop.worst_following_error)))
+    print(f"log: {result.log_dir}")
+    if loop.outcome is Outcome.STOPPED:
+        return EXIT_SIGTERM if result.stop_signal == signal.SIGTERM else EXIT_SIGINT
+    return 0
+
+
+def cmd_move(args) -> int:
+    from orthoglide.run.operate import tool_pose
+
+    machine = _machine(args)
+    if args.joints is not None:
+        target = np.array(args.joints)
+        return _moved(args, machine, f"move --joints {' '.join(f'{x:g}' for x in target)}", lambda pose: target)
+    if args.table is not None and args.strategy:
+        raise UserError("--table and --strategy optimal: give one (the table's position, or the best one)")
+    what = f"move --tool {args.tool[0]:g} {args.tool[1]:g}" + (f" --table {args.table:g}" if args.table is not None
+                                                               else " --strategy optimal" if args.strategy else "")
+    return _moved(args, machine, what, lambda pose: tool_pose(machine, args.tool, args.table,
+                                                              args.strategy == "optimal", pose))
+
+
+def cmd_jog(args) -> int:
+    from orthoglide.run.operate import jog_pose
+
+    machine = _machine(args)
+    return _moved(args, machine, f"jog {args.axis} {args.distance:g}",
+                  lambda pose: jog_pose(machine, args.axis, args.distance, pose))
+
+
+def cmd_reset(args) -> int:
+    from orthoglide.run.operate import error_name, reset_faults
+
+    machine = _machine(args)
+    interface, channel = _bus_of(args, machine)
+    resets = reset_faults(machine, args.axes, interface=interface, channel=channel)
+    for r in resets:
+        if r.before == "FAULT":
+            print(f"{r.joint}: FAULT, error {error_name(r.error_code)} -> {r.after}")
+        else:
+            print(f"{r.joint}: {r.before}, no fault to reset"
+                  + (f" (last error {error_name(r.error_code)})" if r.error_code else ""))
+    still = [r.joint for r in resets if r.after == "FAULT"]
+    if still:
+        print(f"still in FAULT: {', '.join(still)} (the cause persists: see the drive's error)")
+        return EXIT_FAULT
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="orthoglide", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log what the controller does")
@@ -494,6 +641,52 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", help="directory for report.html and the figures (default RUN_DIR/report)")
     report.add_argument("--machine", help="machine file (default: the one the run's summary.json names)")
     report.set_defaults(run=cmd_report)
+
+    from orthoglide.config.machine import JOINT_NAMES
+
+    def on_the_bus(command, moves: bool):
+        command.add_argument("--machine", default=str(shipped(DEFAULT_MACHINE)), help="machine file")
+        command.add_argument("--bus", metavar="INTERFACE", help="override the machine file's bus.interface")
+        command.add_argument("--channel", help="bus channel, e.g. vcan0 or can0")
+        if moves:
+            command.add_argument("--log", help="run log directory (default runs/DATE-TIME, made unique)")
+            command.add_argument("--overwrite", action="store_true", help="replace the run log already in --log")
+            command.add_argument("--no-realtime", action="store_true",
+                                 help="do not ask for SCHED_FIFO and locked memory")
+
+    status = commands.add_parser("status", help="every drive's state, position and error, and the tool's pose")
+    on_the_bus(status, moves=False)
+    status.add_argument("--watch", nargs="?", type=float, const=1.0, metavar="SECONDS",
+                        help="refresh every SECONDS (default 1) until Ctrl-C")
+    status.add_argument("--json", action="store_true", help="one JSON object (per refresh) for programs")
+    status.set_defaults(run=cmd_status)
+
+    home = commands.add_parser("home", help="home the axes that need it, in the machine file's homing_order")
+    home.add_argument("axes", nargs="*", metavar="AXIS", help="default: every axis that homes")
+    on_the_bus(home, moves=False)
+    home.add_argument("--log", help="run log directory: bus.log and summary.json of the homing")
+    home.add_argument("--overwrite", action="store_true", help="replace the run log already in --log")
+    home.set_defaults(run=cmd_home)
+
+    move = commands.add_parser("move", help="a jerk-limited move from where the drives are to joints or a tool point")
+    target = move.add_mutually_exclusive_group(required=True)
+    target.add_argument("--joints", nargs=3, type=float, metavar=("RHO1", "RHO2", "RHO3"), help="joint positions (m)")
+    target.add_argument("--tool", nargs=2, type=float, metavar=("X", "Y"), help="the tool point on the table (m)")
+    move.add_argument("--table", type=float, metavar="RHO1", help="with --tool: the table's position (default: where it is)")
+    move.add_argument("--strategy", choices=("optimal",), help="with --tool: the table where kappa is best")
+    on_the_bus(move, moves=True)
+    move.set_defaults(run=cmd_move)
+
+    jog = commands.add_parser("jog", help="move one joint by DISTANCE (m) from where it is")
+    jog.add_argument("axis", choices=JOINT_NAMES)
+    jog.add_argument("distance", type=float, help="metres, signed")
+    on_the_bus(jog, moves=True)
+    jog.set_defaults(run=cmd_jog)
+
+    reset = commands.add_parser("reset", help="clear drive faults (the CiA 402 fault reset) and say each error")
+    reset.add_argument("axes", nargs="*", metavar="AXIS", help="default: every drive")
+    on_the_bus(reset, moves=False)
+    reset.set_defaults(run=cmd_reset)
     return parser
 
 

@@ -166,8 +166,8 @@ def _drives(machine: Machine, interface: str, channel: str, simulated: Simulated
         runlog = None
         if log_dir is not None:
             runlog = RunLog(Path(log_dir), CycleRecords(1))
-            record = {"machine": str(Path(machine.file).resolve()), "bus": arguments, **(summary or {})}
-            stack.callback(lambda: runlog.close(record))
+            header = {"machine": str(Path(machine.file).resolve()), "bus": arguments}
+            stack.callback(lambda: runlog.close({**header, **(summary or {})}))     # as it is by then
         if interface == "virtual" and simulated is None:
             sims = SimulatedDrives(interface, channel, [d.node_id for d in machine.drives],
                                    positions=home_counts_of(machine, _power_on(machine)),

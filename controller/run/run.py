@@ -218,10 +218,11 @@ def drive_group(machine: Machine, bus: can.BusABC, watchdog: bool = True) -> Dri
 
 
 def not_referenced(machine: Machine, group: DriveGroup) -> list[str]:
-    """The joints that need homing and whose drive does not say it is referenced (configured, disabled
-    drives, left in CSP)."""
-    return [d.name for d, drive in zip(machine.drives, group.drives)
-            if d.homing is not None and not homing.attained(drive, restore=ds.MODE_CYCLIC_SYNCHRONOUS_POSITION)]
+    """The joints that need homing and whose drive does not say it is referenced, in the homing
+    order (of configured, disabled drives, left in CSP)."""
+    names = [d.name for d in machine.drives]
+    return [name for name in machine.homing_order
+            if not homing.attained(group.drives[names.index(name)], restore=ds.MODE_CYCLIC_SYNCHRONOUS_POSITION)]
 
 
 def _tool_events(stream: sp.Setpoints) -> list[dict]:
