@@ -9,6 +9,8 @@ from orthoglide.cli.main import main
 from conftest import MACHINE_FILE, PAPER_JOB_TEXT, ROOT, machine_text
 
 NO_CSP = ROOT / "tests" / "data" / "eds" / "no-csp.eds"
+IPOS = ROOT / "tests" / "data" / "eds" / "ipos-like.eds"
+SLIDER_A = "slider_a: {node_id: 2, counts_per_meter: 100000000, following_error: 0.002, "
 
 CIRCLE = "  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10.0}\n"
 HEAD = "machine: machine.yaml\nstrategy: optimal\n"
@@ -138,6 +140,36 @@ MACHINE_CASES = [
      "geometry.link_lengths", r"item 1 must be a finite number within \+-1e\+12, got a number of 400 digits"),
     ("a 400-digit feedback timeout", {"feedback_timeout_cycles:": "feedback_timeout_cycles: " + "9" * 400},
      "feedback_timeout_cycles:", "bus.feedback_timeout_cycles", r"must be <= 1000000, got a number of 400 digits"),
+    ("an unknown homing method", {"slider_a: {node_id": SLIDER_A + "homing: {method: 2, position: 0.0, "
+                                  "speeds: [0.5, 0.05], acceleration: 5.0}}", "home:": "home: [0.0, 0.75, 0.75]\n"
+                                  "homing_order: [slider_a]"},
+     "slider_a: {node_id", "drives.slider_a.homing.method",
+     r"2 is not a homing method the controller knows: 3, 4, 5, 6, 19, 20, 21, 22, 33, 34, 35, 37"),
+    ("a home point off the axis", {"slider_a: {node_id": SLIDER_A + "homing: {method: 37, position: 1.6, "
+                                   "speeds: [0.5, 0.05], acceleration: 5.0}}",
+                                   "home:": "home: [0.0, 0.75, 0.75]\nhoming_order: [slider_a]"},
+     "slider_a: {node_id", "drives.slider_a.homing.position",
+     r"1.6 m is outside the travel of slider_a 0..1.5 m"),
+    ("a homing speed above the joint's", {"slider_a: {node_id": SLIDER_A + "homing: {method: 37, position: 0.0, "
+                                          "speeds: [3.0, 0.05], acceleration: 5.0}}",
+                                          "home:": "home: [0.0, 0.75, 0.75]\nhoming_order: [slider_a]"},
+     "slider_a: {node_id", "drives.slider_a.homing.speeds",
+     r"item 1 must be > 0 and at most max_velocity \(2 m/s\), got 3"),
+    ("homing as a word", {"slider_a: {node_id": SLIDER_A + "homing: incremental}"},
+     "slider_a: {node_id", "drives.slider_a.homing", r"must be `absolute` or \{method, position, speeds, "
+                                                     r"acceleration\}, got 'incremental'"),
+    ("homing without an order", {"slider_a: {node_id": SLIDER_A + "homing: {method: 37, position: 0.0, "
+                                 "speeds: [0.5, 0.05], acceleration: 5.0}}"},
+     "drives:      ", "drives", r"slider_a homes: give homing_order, the order in which the axes home"),
+    ("an absolute drive in the homing order", {"slider_a: {node_id": SLIDER_A + "homing: {method: 37, "
+                                               "position: 0.0, speeds: [0.5, 0.05], acceleration: 5.0}}",
+                                               "home:": "home: [0.0, 0.75, 0.75]\nhoming_order: [slider_a, table]"},
+     "homing_order", "homing_order", r"table has no homing \(it is absolute\): nothing to home"),
+    ("a drive whose EDS cannot home", {"slider_a: {node_id": SLIDER_A + f"eds: {IPOS}, homing: {{method: 37, "
+                                       "position: 0.0, speeds: [0.5, 0.05], acceleration: 5.0}}",
+                                       "home:": "home: [0.0, 0.75, 0.75]\nhoming_order: [slider_a]"},
+     "slider_a: {node_id", "drives.slider_a.homing",
+     r"drive 2 cannot home: its EDS ipos-like.eds has no 0x607C:0, 0x6098:0, 0x6099:1, 0x6099:2, 0x609A:0"),
 ]
 
 JOB_CASES = [
