@@ -17,7 +17,10 @@ joints:                               # metres, m/s, m/s^2, m/s^3; each may set 
 
 drives:                               # CANopen node ids; counts per metre of joint travel; each may
                                       # set eds (its EDS or DCF, relative to this file; default the
-                                      # project's) and fatal_statusword_bits (e.g. [7, 11])
+                                      # project's), fatal_statusword_bits (e.g. [7, 11]) and
+                                      # homing: absolute (the default: the position is trusted) or
+                                      # {method, position, speeds, acceleration} with homing_order
+                                      # below (see the README, "Commissioning")
   table:    {node_id: 1, counts_per_meter: 100000000, following_error: 0.002}
   slider_a: {node_id: 2, counts_per_meter: 100000000, following_error: 0.002}
   slider_b: {node_id: 3, counts_per_meter: 100000000, following_error: 0.002}

@@ -499,7 +499,6 @@ def cmd_home(args) -> int:
 
 
 def _moved(args, machine, what, target_of) -> int:
-    from orthoglide.model import kinematics as kin
     from orthoglide.run.operate import move_to
     from orthoglide.servo.loop import Outcome
 

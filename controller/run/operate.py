@@ -29,8 +29,8 @@ import numpy as np
 from orthoglide.config.machine import JOINT_NAMES, Machine
 from orthoglide.drivers import cia402 as ds
 from orthoglide.drivers import homing
-from orthoglide.drivers.drive import Cia402Drive, DriveError, DriveGroup
-from orthoglide.drivers.scaling import to_counts
+from orthoglide.drivers.drive import Cia402Drive, DriveError
+from orthoglide.drivers.scaling import to_counts, to_meters
 from orthoglide.drivers.sim_drive import SimulatedDrives
 from orthoglide.model import kinematics as kin
 from orthoglide.plan import redundancy
@@ -184,8 +184,16 @@ def _drives(machine: Machine, interface: str, channel: str, simulated: Simulated
 
 
 # ---------------------------------------------------------------- homing
+def _meters(machine: Machine, axis: int, counts: int) -> float:
+    """One drive's counts as its joint's position (m)."""
+    drive = machine.drives[axis]
+    return float(to_meters(np.array([counts]), drive.counts_per_meter, drive.sign, drive.offset)[0])
+
+
 @dataclass(frozen=True)
 class Homed:
+    """One axis homed: where its drive says it is."""
+
     joint: str
     counts: int          # position actual value after homing
     position: float      # m
@@ -235,7 +243,7 @@ def home_axes(machine: Machine, axes: Sequence[str] = (), *, interface: str, cha
                 axis = JOINT_NAMES.index(name)
                 joint = machine.joints[axis]
                 counts = homing.home(group.drives[axis], homing_of(machine, axis))
-                position = float(decode(machine, np.array([[counts if i == axis else 0 for i in range(3)]]))[0, axis])
+                position = _meters(machine, axis, counts)
                 homed = Homed(name, counts, position)
                 done.append(homed)
                 summary["homed"].append(asdict(homed))
@@ -279,6 +287,8 @@ class DriveStatus:
 
 @dataclass(frozen=True)
 class MachineStatus:
+    """Every drive's status and, when all gave their position, the pose they make."""
+
     drives: tuple[DriveStatus, ...]
     tool: tuple[float, float] | None       # m, C on the table (forward kinematics of the positions)
     assembly: int | None
@@ -334,7 +344,7 @@ def _drive_status(machine: Machine, axis: int, drive: Cia402Drive) -> DriveStatu
     statusword = values["statusword"]
     state = ds.state_of(statusword) if statusword is not None else "no answer"
     counts = values["counts"]
-    position = None if counts is None else float(decode(machine, np.array([[counts] * 3]))[0, axis])
+    position = None if counts is None else _meters(machine, axis, counts)
     if config.homing is None:
         referenced = "absolute"
     elif statusword is None:
@@ -354,6 +364,8 @@ def _drive_status(machine: Machine, axis: int, drive: Cia402Drive) -> DriveStatu
 # ---------------------------------------------------------------- fault reset
 @dataclass(frozen=True)
 class Reset:
+    """One drive's fault reset: its state and error before, its state after."""
+
     joint: str
     before: str            # CiA 402 state before
     error_code: int        # 0x603F before the reset (0: none, or the drive has no 0x603F)
