@@ -260,6 +260,14 @@ def test_a_clean_operation_leaves_no_drive_faulted_by_the_lost_controller_heartb
         assert [referenced.sims.drives[n].mode for n in NODES] == [ds.MODE_CYCLIC_SYNCHRONOUS_POSITION] * 3
 
 
+def test_status_says_which_drive_does_not_answer(homed_machine):
+    homed_machine.sims.inject(3, "silent")
+    status = op.read_status(homed_machine.machine, **homed_machine.bus)
+    silent = status.drives[2]
+    assert (silent.state, silent.counts, silent.referenced, silent.nmt) == ("no answer", None, "unknown (no answer)", None)
+    assert status.drives[0].state == "SWITCH ON DISABLED" and status.tool is None
+
+
 # ---------------------------------------------------------------- the commands
 def test_the_commands_on_the_embedded_virtual_bus(tmp_path, capsys):
     assert main(["status", "--json"]) == 0
@@ -305,3 +313,17 @@ def test_home_and_run_refusal_from_the_command_line(homed_machine, capsys, job_f
     summary = json.loads((tmp_path / "h" / "summary.json").read_text())
     assert summary["outcome"] == "completed" and [h["joint"] for h in summary["homed"]] == ORDER
     assert (tmp_path / "h" / "bus.log").stat().st_size > 0
+
+
+def test_status_watch_refreshes_until_ctrl_c():
+    import signal
+    import subprocess
+    import sys
+
+    watch = subprocess.Popen([sys.executable, "-m", "orthoglide", "status", "--watch", "0.05", "--json"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines = [json.loads(watch.stdout.readline()) for _ in range(2)]
+    watch.send_signal(signal.SIGINT)
+    out, err = watch.communicate(timeout=30)
+    assert watch.returncode == 0, err
+    assert all(len(status["drives"]) == 3 for status in lines)

@@ -332,15 +332,15 @@ def read_status(machine: Machine, *, interface: str, channel: str,
 
 def _drive_status(machine: Machine, axis: int, drive: Cia402Drive) -> DriveStatus:
     joint, config = machine.joints[axis], machine.drives[axis]
-    values = {}
+    values = dict.fromkeys(("statusword", "mode", "counts", "error_register", "error_code"))
     for name, entry in (("statusword", ds.STATUSWORD), ("mode", ds.MODES_OF_OPERATION_DISPLAY),
                         ("counts", ds.POSITION_ACTUAL_VALUE), ("error_register", ds.ERROR_REGISTER),
                         ("error_code", ds.ERROR_CODE)):
         try:
             values[name] = drive.read(entry) if drive.has(entry) else None
-        except DriveError as exc:
+        except DriveError as exc:             # a drive that does not answer is not asked again
             log.warning("%s", exc)
-            values[name] = None
+            break
     statusword = values["statusword"]
     state = ds.state_of(statusword) if statusword is not None else "no answer"
     counts = values["counts"]
