@@ -19,8 +19,8 @@ drives:                               # CANopen node ids; counts per metre of jo
                                       # set eds (its EDS or DCF, relative to this file; default the
                                       # project's), fatal_statusword_bits (e.g. [7, 11]) and
                                       # homing: absolute (the default: the position is trusted) or
-                                      # {method, position, speeds, acceleration} with homing_order
-                                      # below (see the README, "Commissioning")
+                                      # {method, position, speeds, acceleration} and a top-level
+                                      # homing_order (see the README, "Commissioning")
   table:    {node_id: 1, counts_per_meter: 100000000, following_error: 0.002}
   slider_a: {node_id: 2, counts_per_meter: 100000000, following_error: 0.002}
   slider_b: {node_id: 3, counts_per_meter: 100000000, following_error: 0.002}

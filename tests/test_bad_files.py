@@ -164,7 +164,7 @@ MACHINE_CASES = [
     ("an absolute drive in the homing order", {"slider_a: {node_id": SLIDER_A + "homing: {method: 37, "
                                                "position: 0.0, speeds: [0.5, 0.05], acceleration: 5.0}}",
                                                "home:": "home: [0.0, 0.75, 0.75]\nhoming_order: [slider_a, table]"},
-     "homing_order", "homing_order", r"table has no homing \(it is absolute\): nothing to home"),
+     "homing_order: [slider_a, table]", "homing_order", r"table has no homing \(it is absolute\): nothing to home"),
     ("a drive whose EDS cannot home", {"slider_a: {node_id": SLIDER_A + f"eds: {IPOS}, homing: {{method: 37, "
                                        "position: 0.0, speeds: [0.5, 0.05], acceleration: 5.0}}",
                                        "home:": "home: [0.0, 0.75, 0.75]\nhoming_order: [slider_a]"},
