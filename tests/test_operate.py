@@ -5,6 +5,7 @@ operations, as `orthoglide sim-drives` keeps them between commands.
 """
 
 import json
+import re
 import uuid
 
 import numpy as np
@@ -304,6 +305,9 @@ def test_a_refused_operation_is_one_line_and_exit_status_2(tmp_path, capsys, arg
 
 def test_home_and_run_refusal_from_the_command_line(homed_machine, capsys, job_files, tmp_path):
     job = job_files(SHORT_JOB, homed_machine.path.read_text(), name="short.yaml")
+    assert main(["check", str(job)]) == 0
+    assert re.search(r"\n  homing +slider_b, slider_a, table must be referenced \(orthoglide home\)",
+                     capsys.readouterr().out)
     # the embedded virtual bus starts new simulated drives each time: never referenced
     assert main(["run", str(job), "--log", str(tmp_path / "r"), "--no-realtime"]) == 2
     assert "slider_b, slider_a, table not referenced: home them first" in capsys.readouterr().err

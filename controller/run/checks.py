@@ -130,6 +130,9 @@ def check_job(job: Job, start_pose: np.ndarray | None, plan: Plan | None = None)
                               int(round(drive.following_error * drive.counts_per_meter)))
         except ValueError as exc:
             report.problems.append(f"drive {drive.node_id} ({drive.name}) cannot be configured: {exc}")
+    if machine.homing_order:
+        report.add("homing", f"{', '.join(machine.homing_order)} must be referenced (orthoglide home): "
+                             "run asks each drive before enabling any")
     frames = cyclic_frames(machine)
     report.add("bus load", bus_load_fact(machine, frames))
     bus = machine.bus
