@@ -296,6 +296,8 @@ def test_the_commands_on_the_embedded_virtual_bus(tmp_path, capsys):
     (["move", "--tool", "0.1", "0.5", "--table", "0.1", "--strategy", "optimal"], "error: --table and --strategy"),
     (["move", "--tool", "5", "5"], "error: refused: from the drives' positions: the tool cannot reach (5, 5) m"),
     (["reset", "elbow"], "error: refused: unknown axis 'elbow'"),
+    (["jog", "table", "nan"], "error: refused: from the drives' positions: table to nan m is outside its soft limits"),
+    (["status", "--watch", "-1"], "error: --watch: give the refresh period in seconds, 0.01 to 3600, got -1"),
 ])
 def test_a_refused_operation_is_one_line_and_exit_status_2(tmp_path, capsys, argv, message):
     assert main(argv + (["--log", str(tmp_path / "log")] if argv[0] in ("move", "jog") else [])) == 2

@@ -460,6 +460,8 @@ def cmd_status(args) -> int:
 
     from orthoglide.run.operate import read_status
 
+    if args.watch is not None and not 0.01 <= args.watch <= 3600:
+        raise UserError(f"--watch: give the refresh period in seconds, 0.01 to 3600, got {args.watch:g}")
     machine = _machine(args)
     interface, channel = _bus_of(args, machine)
     try:
