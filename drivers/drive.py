@@ -211,6 +211,12 @@ class Cia402Drive:
         """NMT enter pre-operational: PDOs stop, SDO still answers."""
         self._nmt(ds.NMT_ENTER_PRE_OPERATIONAL)
 
+    def release_watchdog(self) -> None:
+        """Stop consuming the controller's heartbeat (0x1016:1 = 0), where it was asked to: a
+        disabled drive the controller leaves on purpose has nothing to fault for."""
+        if any(e == ds.CONSUMER_HEARTBEAT_TIME for e, _ in self.configuration):
+            self.write(ds.CONSUMER_HEARTBEAT_TIME, 0)
+
     def _nmt(self, command: int) -> None:
         try:
             self.node.nmt.send_command(command)
@@ -274,12 +280,17 @@ class Cia402Drive:
                 logger.info("drive %d: %s disabled", self.id, pdo.name)
         for entry, value in self.configuration:
             self.write(entry, value)
-        self.write(ds.MODES_OF_OPERATION, ds.MODE_CYCLIC_SYNCHRONOUS_POSITION)
+        self.set_mode(ds.MODE_CYCLIC_SYNCHRONOUS_POSITION)
+
+    def set_mode(self, mode: int) -> None:
+        """0x6060 = mode, then 0x6061 polled until it shows it, `mode_timeout` at most."""
+        self.write(ds.MODES_OF_OPERATION, mode)
         deadline = time.monotonic() + self.mode_timeout
-        while (mode := self.read(ds.MODES_OF_OPERATION_DISPLAY)) != ds.MODE_CYCLIC_SYNCHRONOUS_POSITION:
+        while (shown := self.read(ds.MODES_OF_OPERATION_DISPLAY)) != mode:
             if time.monotonic() > deadline:
+                name = "CSP" if mode == ds.MODE_CYCLIC_SYNCHRONOUS_POSITION else f"mode {mode}"
                 raise DriveError(self.id, self.known_state, f"modes of operation display (0x6061) is "
-                                 f"{mode}, not CSP, {self.mode_timeout:g} s after 0x6060 = 8")
+                                 f"{shown}, not {name}, {self.mode_timeout:g} s after 0x6060 = {mode}")
             time.sleep(0.002)
 
     def position(self) -> int:
@@ -486,9 +497,10 @@ class DriveGroup:
         return positions
 
     def bring_down(self) -> None:
-        """Every drive to SWITCH ON DISABLED, then NMT pre-operational; the first error raised."""
+        """Every drive to SWITCH ON DISABLED, then NMT pre-operational, then its watchdog of the
+        controller released (the controller's heartbeat stops when it closes); the first error raised."""
         self.faults.disarm()
-        self._each(Cia402Drive.disable, Cia402Drive.enter_pre_operational)
+        self._each(Cia402Drive.disable, Cia402Drive.enter_pre_operational, Cia402Drive.release_watchdog)
 
     def quick_stop(self) -> None:
         """Quick stop every drive by SDO (stop sending enabling RPDOs first)."""

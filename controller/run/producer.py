@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -23,6 +23,7 @@ from orthoglide.plan.planner import schedule_job
 from orthoglide.run.checks import StreamCheck
 from orthoglide.servo.shared import Ring
 from orthoglide.stream import chunks as ch
+from orthoglide.stream.setpoints import Setpoints
 from orthoglide.stream.stop import HOLD_CYCLES
 
 log = logging.getLogger(__name__)
@@ -35,22 +36,38 @@ class ProducerError(Exception):
 
 
 class Producer:
-    """Fills `ring` from the job's chunks; `fill_first` before the loop starts, then a thread."""
+    """Fills `ring` from a stream's chunks; `fill_first` before the loop starts, then a thread."""
 
-    def __init__(self, ring: Ring, job: Job, start_pose: np.ndarray, check: StreamCheck,
-                 write: Callable[[np.ndarray, np.ndarray, np.ndarray], None], stop: Callable[[str], None]):
-        """write(t, position, targets): where each chunk's rows are recorded (setpoints.csv);
-        stop(reason): asks for the controlled stop when a chunk is refused or the producer fails."""
+    def __init__(self, ring: Ring, pieces: Iterator[ch.Chunk], cycles: int, cycle_time: float,
+                 write: Callable[[np.ndarray, np.ndarray, np.ndarray], None], stop: Callable[[str], None],
+                 check: StreamCheck | None = None):
+        """pieces: the stream's chunks in order, `cycles` rows in all; check: the first pass's
+        digests, which every chunk must match (None: the pieces are the validated arrays
+        themselves, as a move's); write(t, position, targets): where each chunk's rows are
+        recorded (setpoints.csv); stop(reason): asks for the stop when a chunk is refused."""
         self.ring, self.check = ring, check
-        self.total = check.cycles + HOLD_CYCLES
+        self.total = cycles + HOLD_CYCLES
         self.written = 0
         self.failure: str | None = None
         self._write, self._stop = write, stop
-        self._cycle = job.machine.motion.cycle_time
-        self._chunks = ch.chunks(schedule_job(job, time_scale=check.time_scale), start_pose)
+        self._cycle = cycle_time
+        self._chunks = pieces
         self._rows: np.ndarray | None = None      # the chunk being copied in, as ring records
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, name="producer", daemon=True)
+
+    @classmethod
+    def of_job(cls, ring: Ring, job: Job, start_pose: np.ndarray, check: StreamCheck, write, stop) -> Producer:
+        """The job's chunks made again as the first pass made them, each checked against its digest."""
+        pieces = ch.chunks(schedule_job(job, time_scale=check.time_scale), start_pose)
+        return cls(ring, pieces, check.cycles, job.machine.motion.cycle_time, write, stop, check)
+
+    @classmethod
+    def of_stream(cls, ring: Ring, stream: Setpoints, targets: np.ndarray, write, stop) -> Producer:
+        """A short stream validated whole (a move), as one chunk."""
+        piece = ch.Chunk(0, 0, targets, stream.position, stream.velocity, stream.acceleration, stream.path_start,
+                         None, ch.digest(targets))
+        return cls(ring, iter([piece]), len(targets), stream.cycle_time, write, stop)
 
     def __enter__(self) -> Producer:
         self.fill_first()
@@ -103,8 +120,8 @@ class Producer:
             rows["velocity"] = rows["acceleration"] = 0.0      # the stream ends at rest
             return rows
         check = self.check
-        if (chunk.index >= len(check.digests) or chunk.digest != check.digests[chunk.index]
-                or chunk.first != check.chunk_firsts[chunk.index]):
+        if check is not None and (chunk.index >= len(check.digests) or chunk.digest != check.digests[chunk.index]
+                                  or chunk.first != check.chunk_firsts[chunk.index]):
             raise ProducerError(f"chunk {chunk.index} (cycles {chunk.first}..{chunk.stop - 1}) differs from the "
                                 f"validated one: it is not sent")
         rows = np.zeros(len(chunk.targets), self.ring.dtype)

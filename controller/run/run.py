@@ -44,10 +44,13 @@ from orthoglide.run.keys import Keys
 from orthoglide.servo.feed import SETPOINT
 from orthoglide.servo.operate import COMMAND, STATUS, Code
 from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome
-from orthoglide.servo.process import ServoProcess, ServoSpec, ServoThread, drive_group, open_bus, stop_all
+from orthoglide.servo.process import (ServoProcess, ServoSpec, ServoThread, drive_group,
+                                      open_bus, stop_all)
 from orthoglide.servo.runlog import CAPTURE_FRAMES, FRAME, RunLog
 from orthoglide.servo.shared import Ring, Slot
 from orthoglide.servo.state import CycleRecords, Watch
+from orthoglide.stream import setpoints as sp
+from orthoglide.stream.rate import RateLimits, rate_limits, stream_peaks
 from orthoglide.stream.validate import decode, encode
 
 log = logging.getLogger(__name__)
@@ -77,9 +80,10 @@ class RunFailed(Exception):
 @dataclass(frozen=True)
 class RunResult:
     loop: LoopResult
-    check: StreamCheck          # what was validated and sent (the rows are in setpoints.csv)
+    check: StreamCheck | None           # a job's: what was validated and sent (the rows are in setpoints.csv)
     log_dir: Path
     stop_signal: int | None = None      # the signal that asked for the stop, if one did
+    stream: sp.Setpoints | None = None  # a move's, whole
 
 
 Progress = Callable[[int, int, np.ndarray, int, int], None]   # (cycles, total, worst error m, late, missed)
@@ -97,6 +101,62 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
             realtime: bool = True, simulated: SimulatedDrives | None = None, keys: int | None = None) -> RunResult:
     """Run the job; `RunRefused` before anything moves, `RunFailed` on a fault.
 
+    Step 1 here, steps 2 to 5 in `run_stream`, with the job's stream checked again from
+    where the drives are and regenerated chunk by chunk by the `Producer`.
+    """
+    machine = job.machine
+    report = check_job(job, machine.home)                         # 1: before any bus is opened
+    if not report.ok:
+        raise RunRefused("; ".join(report.problems))
+
+    def prepare(pose: np.ndarray, ring: Ring, write, stop) -> Prepared:
+        again = check_job(job, pose)                              # 3: from where the drives are
+        if not again.ok:
+            raise RunRefused("; ".join(again.problems))
+        check = again.check
+        facts = {"tool_events": _tool_events(check), "path_start_cycle": check.path_start,   # logged only: no
+                 "stream_cycles": check.cycles, "time_scale": check.time_scale}               # outputs are wired yet
+        return Prepared(check.first_targets, Producer.of_job(ring, job, pose, check, write, stop), again.rate,
+                        facts, check=check)
+
+    start = machine.home if machine.home is not None else report.check.first_pose
+    return run_stream(machine, prepare, interface=interface, channel=channel, log_dir=log_dir,
+                      summary={"job": str(Path(job.file).resolve())}, power_on=start, progress=progress,
+                      realtime=realtime, simulated=simulated, keys=keys)
+
+
+@dataclass
+class Prepared:
+    """What `run_stream` streams, made once the drives' pose is known: validated whole, produced in a window."""
+
+    first_targets: np.ndarray          # (axes,) counts: must be where the drives are
+    producer: Producer
+    rate: RateLimits                   # what hold, resume and override may do on it
+    facts: dict                        # for the run's summary
+    check: StreamCheck | None = None
+    stream: sp.Setpoints | None = None
+
+
+#: From the drives' actual pose (m), the ring to fill, where the rows are recorded and how
+#: to ask for a stop: what to stream, or `RunRefused`.
+Prepare = Callable[[np.ndarray, Ring, Callable, Callable], Prepared]
+
+
+def prepared_stream(stream: sp.Setpoints, targets: np.ndarray, ring: Ring, write, stop, machine: Machine) -> Prepared:
+    """A short stream validated whole (a move) as what `run_stream` streams."""
+    rate = rate_limits(stream_peaks(stream.position, stream.cycle_time), machine)
+    return Prepared(targets[0], Producer.of_stream(ring, stream, targets, write, stop), rate,
+                    {"stream_cycles": len(targets)}, stream=stream)
+
+
+def run_stream(machine: Machine, prepare: Prepare, *, interface: str, channel: str, log_dir: str | Path,
+               summary: dict, power_on: np.ndarray, progress: Progress | None = None, realtime: bool = True,
+               simulated: SimulatedDrives | None = None, keys: int | None = None) -> RunResult:
+    """Steps 2 to 5 for any stream (a job's, a move's): the drives configured, every axis that
+    needs homing referenced, `prepare` from the drives' pose, its first targets those positions,
+    then enable, loop, bring down. `summary` starts the run's summary; simulated drives power
+    up at `power_on` (m).
+
     The servo side (`orthoglide.servo.process`) owns the bus: in a process of its own,
     or, on the `virtual` bus, in a thread of this one. On the virtual bus the simulated
     drives are started here, unless the caller passes its own started `simulated`
@@ -106,15 +166,9 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     control channel (`control.sock` in the log directory) takes hold, resume, override,
     stop and E-stop, and so do the keys of the terminal `keys` (a file descriptor) if given.
     """
-    machine = job.machine
-    report = check_job(job, machine.home)                         # 1: before any bus is opened
-    if not report.ok:
-        raise RunRefused("; ".join(report.problems))
-    first = report.check
     log_dir = Path(log_dir)
     arguments = bus_arguments(machine, interface, channel)
-    summary = {"job": str(Path(job.file).resolve()), "machine": str(Path(machine.file).resolve()),
-               "bus": arguments,
+    summary = {**summary, "machine": str(Path(machine.file).resolve()), "bus": arguments,
                "outcome": Outcome.REFUSED.value, "reason": "the run did not start"}
     cycle = machine.motion.cycle_time
     with ExitStack() as stack:
@@ -123,15 +177,14 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         runlog = RunLog(log_dir, shared.records, on_failure=requests)   # a log that cannot be written stops the job
         runlog.capture(shared.frames, channel)
         stack.callback(lambda: runlog.close(summary))
-        start = machine.home if machine.home is not None else first.first_pose
         if interface == "virtual" and simulated is None:
             drives = SimulatedDrives(interface, channel, [d.node_id for d in machine.drives],
-                                     positions=home_counts_of(machine, start), eds=[d.eds for d in machine.drives])
+                                     positions=home_counts_of(machine, power_on), eds=[d.eds for d in machine.drives])
             drives.start()
             stack.callback(drives.stop)
         elif interface != "virtual" and machine.bus.simulated_drives:
             stack.enter_context(SimulatedDrivesProcess(interface, channel, [d.node_id for d in machine.drives],
-                                                       positions=home_counts_of(machine, start),
+                                                       positions=home_counts_of(machine, power_on),
                                                        eds=[str(d.eds) for d in machine.drives]))
         spec = ServoSpec(machine, arguments, _axis_checks(machine), *shared.names, realtime=realtime)
         servo = (ServoProcess if interface in CROSS_PROCESS and simulated is None else ServoThread)(spec)
@@ -142,37 +195,36 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         if kind == "frames":
             summary["bus_load"] = bus_load_fact(machine, said[0])    # the figure `check` gave, from the drives' EDS
             try:
-                bus_load(job, said[0])
+                bus_load(machine, said[0])
             except BusLoadError as exc:
                 servo.conn.send(("refuse",))
                 raise RunRefused(str(exc)) from None
             kind, *said = _receive(servo)
         if kind != "configured":                                    # 2: nothing enabled yet
             _failed(summary, kind, said)
-        counts = said[0]
+        counts, unreferenced = said
         pose = decode(machine, counts[None])[0]
         summary["start_pose"] = pose
-        report = check_job(job, pose)                             # 3: from where the drives are
-        if not report.ok or np.any(report.check.first_targets != counts):
-            problems = report.problems or [f"first targets {report.check.first_targets.tolist()} differ from "
-                                           f"the drives' positions {counts.tolist()}"]
-            summary.update(reason=f"refused from the drives' positions: {'; '.join(problems)}")
-            servo.conn.send(("refuse",))
-            raise RunRefused(f"from the drives' positions: {'; '.join(problems)}")
-        check = report.check
         runlog.open_setpoints()
-        summary["tool_events"] = _tool_events(check)              # logged only: no outputs are wired yet
-        runlog.start()                                            # feedback flushed as it comes
-        producer = Producer(shared.setpoints, job, pose, check, runlog.write_setpoints, requests)
         try:
-            stack.enter_context(producer)                         # the ring filled before the loop starts
-        except ProducerError as exc:
-            summary.update(reason=str(exc))
+            if unreferenced:
+                raise RunRefused(f"{', '.join(unreferenced)} not referenced: home "
+                                 f"{'it' if len(unreferenced) == 1 else 'them'} first (orthoglide home "
+                                 f"{' '.join(unreferenced)})")
+            prepared = prepare(pose, shared.setpoints, runlog.write_setpoints, requests)   # 3: from the drives' pose
+            if np.any(prepared.first_targets != counts):
+                raise RunRefused(f"first targets {prepared.first_targets.tolist()} differ from "
+                                 f"the drives' positions {counts.tolist()}")
+            summary.update(prepared.facts)
+            runlog.start()                                        # feedback flushed as it comes
+            stack.enter_context(prepared.producer)                # the ring filled before the loop starts
+        except (RunRefused, ProducerError) as exc:
+            summary.update(reason=f"refused from the drives' positions: {exc}")
             servo.conn.send(("refuse",))
-            raise RunRefused(str(exc)) from None
-        servo.conn.send(("go", producer.total, report.rate))      # 4: the servo enables and streams
-        with _signals(requests), _reporting(progress, shared.records, producer.total, machine), \
-                _operating(log_dir, requests, shared, report.rate.ceiling, keys):
+            raise RunRefused(f"from the drives' positions: {exc}") from None
+        servo.conn.send(("go", prepared.producer.total, prepared.rate))   # 4: the servo enables and streams
+        with _signals(requests), _reporting(progress, shared.records, prepared.producer.total, machine), \
+                _operating(log_dir, requests, shared, prepared.rate.ceiling, keys):
             kind, *said = _receive(servo, requests)
         if kind != "result":
             _failed(summary, kind, said)
@@ -180,13 +232,11 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         if runlog.failure is not None:                            # stopped by the log's failure: a fault
             result = dataclasses.replace(result, outcome=Outcome.FAULT)
         summary.update(outcome=result.outcome.value, reason=result.reason, cycles=result.cycles,
-                       stop_cycle=result.stop_cycle, path_start_cycle=check.path_start,
-                       stream_cycles=check.cycles, time_scale=check.time_scale,
-                       worst_following_error_m=result.worst_following_error, timing=result.timing,
-                       faults=faults, send_retries=retries)
+                       stop_cycle=result.stop_cycle, worst_following_error_m=result.worst_following_error,
+                       timing=result.timing, faults=faults, send_retries=retries)
     if result.outcome is Outcome.FAULT:
         raise RunFailed(result.reason)
-    return RunResult(result, check, log_dir, requests.signal)
+    return RunResult(result, prepared.check, log_dir, requests.signal, prepared.stream)
 
 
 def _failed(summary: dict, kind: str, said: list) -> None:

@@ -32,6 +32,8 @@ import can
 import numpy as np
 
 from orthoglide.config.machine import Machine
+from orthoglide.drivers import cia402 as ds
+from orthoglide.drivers import homing
 from orthoglide.drivers.drive import DriveError, DriveGroup
 from orthoglide.servo.clock import realtime_restore, realtime_setup
 from orthoglide.servo.feed import SETPOINT, SetpointFeed
@@ -65,15 +67,24 @@ class ServoSpec:
     realtime: bool
 
 
-def drive_group(machine: Machine, bus: can.BusABC) -> DriveGroup:
-    """The machine's drives on `bus`, as the machine file configures them."""
+def drive_group(machine: Machine, bus: can.BusABC, watchdog: bool = True) -> DriveGroup:
+    """The machine's drives on `bus`, as the machine file configures them (without `watchdog`:
+    no controller heartbeat, for what only reads and resets and may end at any time)."""
     return DriveGroup(bus, [d.node_id for d in machine.drives], cycle_time=machine.motion.cycle_time,
                       heartbeat_period=machine.bus.heartbeat_period,
                       following_error_windows=[int(round(d.following_error * d.counts_per_meter))
                                                for d in machine.drives],
                       eds=[d.eds for d in machine.drives], nmt_reset=machine.bus.nmt_reset,
-                      controller_node_id=machine.bus.controller_node_id,
+                      controller_node_id=machine.bus.controller_node_id if watchdog else None,
                       controller_heartbeat_period=machine.bus.controller_heartbeat_period)
+
+
+def not_referenced(machine: Machine, group: DriveGroup) -> list[str]:
+    """The joints that need homing and whose drive does not say it is referenced, in the homing
+    order (of configured, disabled drives, left in CSP)."""
+    names = [d.name for d in machine.drives]
+    return [name for name in machine.homing_order
+            if not homing.attained(group.drives[names.index(name)], restore=ds.MODE_CYCLIC_SYNCHRONOUS_POSITION)]
 
 
 def open_bus(arguments: dict) -> can.BusABC:
@@ -113,10 +124,12 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
         with group:
             try:
                 counts = group.configure()
+                unreferenced = not_referenced(machine, group)
             except DriveError as exc:
+                stop_all(group)
                 conn.send(("failed", str(exc)))
                 return
-            conn.send(("configured", counts))
+            conn.send(("configured", counts, unreferenced))
             verdict = conn.recv()
             if verdict[0] != "go":
                 group.bring_down()
