@@ -55,6 +55,7 @@ logger = logging.getLogger(__name__)
 _NOTIFIER_CYCLE = 0.02             # s: longest receive wait, so that close() is prompt
 SEND_RETRY_FRACTION = 0.5          # of a cycle: how long a refused cyclic frame is sent again
 SEND_RETRY_PAUSE = 50e-6           # s between two tries (a frame is 47 to 135 us at 1 Mbit/s)
+SEND_RETRY_TRIES = 4               # tries of a refused frame, however long the pauses took
 SDO_RETRY_PAUSE = 0.005            # s between two tries of an SDO frame the bus refused
 MODE_SWITCH_TIMEOUT = 1.0          # s: longest 0x6061 may take to show CSP (canopen waits 0.5 s)
 NMT_RESETS = {'node': ds.NMT_RESET_NODE, 'communication': ds.NMT_RESET_COMMUNICATION, 'none': None}
@@ -535,8 +536,9 @@ class DriveGroup:
         A frame the bus refuses with `can.CanOperationError` (on SocketCAN: ENOBUFS, or
         "Transmit buffer full", when the adapter's transmit queue is full) is sent again
         every `SEND_RETRY_PAUSE` until `SEND_RETRY_FRACTION` of a cycle has passed since
-        the cycle's first refusal, then the error is raised: the queue drains at the bus's
-        pace, so a short burst is absorbed within the cycle, a dead bus is a fault.
+        the cycle's first refusal (and `SEND_RETRY_TRIES` times at least), then the error is
+        raised: the queue drains at the bus's pace, so a short burst is absorbed within the
+        cycle, a dead bus is a fault.
         """
         self._retry_until = 0.0
         payload = self._rpdo
@@ -574,7 +576,9 @@ class DriveGroup:
         now = time.perf_counter()
         if not self._retry_until:
             self._retry_until = now + SEND_RETRY_FRACTION * self.cycle_time
-        while now < self._retry_until:
+        tries = 0
+        while now < self._retry_until or tries < SEND_RETRY_TRIES:   # a pause may oversleep: try a few anyway
+            tries += 1
             time.sleep(SEND_RETRY_PAUSE)
             self.send_retries += 1
             try:
