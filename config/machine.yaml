@@ -26,9 +26,10 @@ drives:                               # CANopen node ids; counts per metre of jo
   slider_b: {node_id: 3, counts_per_meter: 100000000, following_error: 0.002}
 
 bus:
-  interface: virtual                  # virtual (in-process, simulated drives), socketcan, or any
-                                      # python-can interface (pcan, kvaser, ixxat, gs_usb, slcan, ...)
+  interface: local                    # local (between processes of this machine), socketcan, virtual
+                                      # (one process), or any python-can interface (pcan, kvaser, ...)
   channel: orthoglide
+  simulated_drives: true              # run starts simulated drives on the bus, in a process of their own
   bitrate: 1000000
   # options: {}                       # more keyword arguments for can.Bus (see the README)
   load_ceiling: 0.80                  # worst case 74.8 % at 1 Mbit/s, 1 ms, 3 drives: see the README

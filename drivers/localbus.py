@@ -54,6 +54,21 @@ def channel_directory(channel: str) -> Path:
     return directory
 
 
+def occupied(channel: str) -> bool:
+    """Whether some connection listens on `channel` (drives, or another controller, already there)."""
+    directory = channel_directory(channel)
+    for name in os.listdir(directory):
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            probe.connect(str(directory / name))
+            return True
+        except (ConnectionRefusedError, FileNotFoundError):
+            (directory / name).unlink(missing_ok=True)
+        finally:
+            probe.close()
+    return False
+
+
 class LocalBus(can.BusABC):
     """One connection to a local channel; every frame sent reaches every other connection."""
 

@@ -31,12 +31,12 @@ from orthoglide.drivers import cia402 as ds
 from orthoglide.drivers import homing
 from orthoglide.drivers.drive import Cia402Drive, DriveError
 from orthoglide.drivers.scaling import to_counts, to_meters
-from orthoglide.drivers.sim_drive import SimulatedDrives
+from orthoglide.drivers.sim_drive import SimulatedDrives, SimulatedDrivesProcess
 from orthoglide.model import kinematics as kin
 from orthoglide.plan import redundancy
 from orthoglide.plan.planner import Plan
 from orthoglide.run.run import (RunFailed, RunRefused, RunResult, bus_arguments, home_counts_of, prepared_stream,
-                                run_stream)
+                                run_stream, simulated_here)
 from orthoglide.servo.process import drive_group, open_bus
 from orthoglide.servo.runlog import CAPTURE_FRAMES, FRAME, CapturedBus, RunLog
 from orthoglide.servo.shared import Ring
@@ -172,6 +172,10 @@ def _drives(machine: Machine, interface: str, channel: str, simulated: Simulated
                                    positions=home_counts_of(machine, _power_on(machine)),
                                    eds=[d.eds for d in machine.drives])
             stack.enter_context(sims)
+        elif simulated_here(machine, interface, channel):
+            stack.enter_context(SimulatedDrivesProcess(interface, channel, [d.node_id for d in machine.drives],
+                                                       positions=home_counts_of(machine, _power_on(machine)),
+                                                       eds=[str(d.eds) for d in machine.drives]))
         bus = open_bus(arguments)
         if runlog is not None:
             bus = CapturedBus(bus, frames)

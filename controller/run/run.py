@@ -35,6 +35,7 @@ import numpy as np
 
 from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
+from orthoglide.drivers import localbus
 from orthoglide.drivers.busload import BusLoadError
 from orthoglide.drivers.sim_drive import SimulatedDrives, SimulatedDrivesProcess
 from orthoglide.run.checks import StreamCheck, bus_load, bus_load_fact, check_job, tool_event_cycles
@@ -182,7 +183,7 @@ def run_stream(machine: Machine, prepare: Prepare, *, interface: str, channel: s
                                      positions=home_counts_of(machine, power_on), eds=[d.eds for d in machine.drives])
             drives.start()
             stack.callback(drives.stop)
-        elif interface != "virtual" and machine.bus.simulated_drives:
+        elif simulated_here(machine, interface, channel):
             stack.enter_context(SimulatedDrivesProcess(interface, channel, [d.node_id for d in machine.drives],
                                                        positions=home_counts_of(machine, power_on),
                                                        eds=[str(d.eds) for d in machine.drives]))
@@ -380,6 +381,16 @@ def _tool_events(check: StreamCheck) -> list[dict]:
                  "" if event.value is None else f" {event.value:g}")
         events.append({"cycle": cycle, "t": at, "kind": event.kind, "value": event.value, "line": event.line})
     return events
+
+
+def simulated_here(machine: Machine, interface: str, channel: str) -> bool:
+    """Whether this run starts simulated drives in a process of their own: the machine file asks
+    for them (`bus.simulated_drives`) on its own interface (another, from --bus, has whatever
+    drives answer) and, on the local bus, nothing is on the channel yet (an `orthoglide
+    sim-drives` there keeps its drives, and their positions, between commands)."""
+    if interface == "virtual" or not machine.bus.simulated_drives or interface != machine.bus.interface:
+        return False
+    return interface != "local" or not localbus.occupied(str(channel))
 
 
 def bus_arguments(machine: Machine, interface: str, channel: str | int) -> dict:
