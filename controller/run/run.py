@@ -229,12 +229,15 @@ def run_stream(machine: Machine, prepare: Prepare, *, interface: str, channel: s
             kind, *said = _receive(servo, requests)
         if kind != "result":
             _failed(summary, kind, said)
-        result, faults, retries, _ = said
+        result, faults, retries, cpu = said
         if runlog.failure is not None:                            # stopped by the log's failure: a fault
             result = dataclasses.replace(result, outcome=Outcome.FAULT)
         summary.update(outcome=result.outcome.value, reason=result.reason, cycles=result.cycles,
                        stop_cycle=result.stop_cycle, worst_following_error_m=result.worst_following_error,
-                       timing=result.timing, faults=faults, send_retries=retries)
+                       timing=result.timing, faults=faults, send_retries=retries,
+                       servo={"process": isinstance(servo, ServoProcess), "cpu_s": cpu,
+                              "cpu_per_cycle_us": cpu / max(result.cycles, 1) * 1e6,
+                              "cores": cpu / max(result.cycles * cycle, 1e-9)})
     if result.outcome is Outcome.FAULT:
         raise RunFailed(result.reason)
     return RunResult(result, prepared.check, log_dir, requests.signal, prepared.stream)

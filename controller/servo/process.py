@@ -26,6 +26,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from dataclasses import dataclass
 
 import can
@@ -146,14 +147,14 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
             loop = ServoLoop(group, SetpointFeed(ring, total), cycle, spec.checks, records, stop,
                              lambda *state: stop_targets(machine, *state), operator, status, per_row)
             with _realtime(spec.realtime):
+                cpu = time.process_time()
                 result = loop.run()                              # a fault inside is its result
-            down = None
+                cpu = time.process_time() - cpu                  # of this process: the loop's alone, in its own
             try:
                 group.bring_down()
             except DriveError as exc:
-                down = str(exc)
                 log.error("bring-down: %s", exc)
-            conn.send(("result", result, [str(f) for f in group.faults.log], group.send_retries, down))
+            conn.send(("result", result, [str(f) for f in group.faults.log], group.send_retries, cpu))
     except BaseException as exc:
         reason = f"{type(exc).__name__} in the servo: {exc}"
         log.exception("%s", reason)
