@@ -73,6 +73,7 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing
+import os
 import signal
 import threading
 import time
@@ -87,6 +88,7 @@ from . import EDS_PATH
 from . import cia402 as ds
 from . import eds
 from . import frames
+from .lifetime import die_with
 from .pdo import PdoLayout, PdoLayoutError
 
 logger = logging.getLogger(__name__)
@@ -780,7 +782,8 @@ class SimulatedDrivesProcess:
         context = multiprocessing.get_context("spawn")
         self._ready, self._done = context.Event(), context.Event()
         self._process = context.Process(target=_serve_simulated, name="orthoglide-sim-drives", daemon=True,
-                                        args=(interface, channel, tuple(node_ids), options, self._ready, self._done))
+                                        args=(interface, channel, tuple(node_ids), options, self._ready, self._done,
+                                              os.getpid()))
 
     def __enter__(self) -> SimulatedDrivesProcess:
         self._process.start()
@@ -797,8 +800,10 @@ class SimulatedDrivesProcess:
             self._process.join()
 
 
-def _serve_simulated(interface, channel, node_ids, options, ready, done) -> None:
+def _serve_simulated(interface, channel, node_ids, options, ready, done, parent) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # the controller decides when they stop
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    die_with(parent)                                    # and they end with it
     with SimulatedDrives(interface, channel, node_ids, **options):
         ready.set()
         done.wait()

@@ -391,7 +391,7 @@ def simulated_here(machine: Machine, interface: str, channel: str) -> bool:
     for them (`bus.simulated_drives`) on its own interface (another, from --bus, has whatever
     drives answer) and, on the local bus, nothing is on the channel yet (an `orthoglide
     sim-drives` there keeps its drives, and their positions, between commands)."""
-    if interface == "virtual" or not machine.bus.simulated_drives or interface != machine.bus.interface:
+    if interface not in CROSS_PROCESS or not machine.bus.simulated_drives or interface != machine.bus.interface:
         return False
     return interface != "local" or not localbus.occupied(str(channel))
 

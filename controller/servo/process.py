@@ -18,7 +18,6 @@ disabled; if it dies, the main process brings the drives down over a new connect
 
 from __future__ import annotations
 
-import ctypes
 import gc
 import logging
 import multiprocessing
@@ -36,6 +35,7 @@ from orthoglide.config.machine import Machine
 from orthoglide.drivers import cia402 as ds
 from orthoglide.drivers import homing
 from orthoglide.drivers.drive import DriveError, DriveGroup
+from orthoglide.drivers.lifetime import die_with
 from orthoglide.servo.clock import realtime_restore, realtime_setup
 from orthoglide.servo.feed import SETPOINT, SetpointFeed
 from orthoglide.servo.loop import AxisChecks, ServoLoop, StopRequest
@@ -49,7 +49,6 @@ from orthoglide.stream.validate import decode, encode
 
 log = logging.getLogger(__name__)
 
-_PR_SET_PDEATHSIG = 1
 SWITCH_INTERVAL = 0.0002      # s: a thread holding the GIL hands it to the loop within 0.2 ms
 
 
@@ -259,22 +258,11 @@ def _main(spec: ServoSpec, conn, parent: int) -> None:
     stop = StopRequest()
     signal.signal(signal.SIGINT, signal.SIG_IGN)       # Ctrl-C reaches the main process, which says stop
     signal.signal(signal.SIGTERM, lambda *_: stop("the controller's main process died", signal.SIGTERM))
-    _die_with(parent)
+    die_with(parent)                                   # SIGTERM: the stop above
     cores = sorted(os.sched_getaffinity(0))
     if len(cores) > 1:
         os.sched_setaffinity(0, {cores[-1]})
     serve(spec, _LockedConnection(conn, lock), stop)
-
-
-def _die_with(parent: int) -> None:
-    """SIGTERM when the main process dies (Linux), so that the loop stops the job instead of running on."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    except (OSError, AttributeError):
-        log.warning("the servo process cannot ask to be told of the main process's death")
-    if os.getppid() != parent:
-        os.kill(os.getpid(), signal.SIGTERM)
 
 
 class _LockedConnection:
