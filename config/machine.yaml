@@ -29,7 +29,7 @@ bus:
   interface: local                    # local (between processes of this machine), socketcan, virtual
                                       # (one process), or any python-can interface (pcan, kvaser, ...)
   channel: orthoglide
-  simulated_drives: true              # run starts simulated drives on the bus, in a process of their own
+  simulated_drives: true              # on the local bus, run starts simulated drives in a process of their own
   bitrate: 1000000
   # options: {}                       # more keyword arguments for can.Bus (see the README)
   load_ceiling: 0.80                  # worst case 74.8 % at 1 Mbit/s, 1 ms, 3 drives: see the README

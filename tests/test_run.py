@@ -3,6 +3,7 @@
 import json
 import os
 import signal
+import struct
 import threading
 import time
 
@@ -178,3 +179,70 @@ def test_tool_events_are_logged_at_their_cycle(job_files, tmp_path, request):
     events_log = (tmp_path / "events.log").read_text()
     for event in summary["tool_events"]:
         assert f"tool event at cycle {event['cycle']}" in events_log
+
+
+def operate(directory, *commands):
+    """An action for `run_with`: the commands, in order, through the run's control channel,
+    each waiting (up to 20 s) for the state it must lead to before the next."""
+    from orthoglide.run.control import request
+
+    def ask(message):
+        answers = request(directory, message)
+        try:
+            return next(answers)
+        finally:
+            answers.close()                      # the connection with it
+
+    def act(sims):
+        for command, state in commands:
+            assert ask(command)["ok"], command
+            end = time.monotonic() + 20
+            while state is not None and time.monotonic() < end:
+                if ask({"cmd": "status"})["status"]["state"] == state:
+                    time.sleep(0.2)                  # and stays there a while
+                    break
+                time.sleep(0.02)
+    return act
+
+
+def test_hold_and_resume_through_the_channel_stay_on_the_path_and_end_where_the_job_ends(job_files, tmp_path,
+                                                                                        request):
+    job = load_job(job_files(SHORT_JOB.replace("duration: 2.0", "duration: 5.0")))
+    result = run_with(job, tmp_path, request, operate(tmp_path, ({"cmd": "hold"}, "held"),
+                                                      ({"cmd": "resume"}, "running")), at=1500)
+    assert result.loop.outcome == "completed"
+    sent = rpdo_targets(read_frames(tmp_path), NODES)
+    feedback = np.genfromtxt(tmp_path / "feedback.csv", delimiter=",", names=True)
+    start = json.loads((tmp_path / "summary.json").read_text())["start_pose"]
+    report = check_job(job, np.array(start), keep_stream=True)
+    stream, targets = report.stream, report.validation.targets
+    held = feedback["state"] == 2                                                # held on the path, drives enabled
+    assert held.sum() > 100 and np.all(feedback["rate"][held] == 0.0)
+    assert np.all(sent[held] == sent[held][0])                                   # one position while held
+    validate_sent(sent, feedback["tau"], stream, machine=job.machine)            # every limit, the path tolerance
+    np.testing.assert_array_equal(sent[-1], targets[-1])                         # the job's own end
+    assert len(sent) > len(targets) + held.sum()                                 # it took longer: the hold and ramps
+
+
+def test_an_e_stop_sends_the_quick_stop_controlword_to_every_drive_in_one_cycle(short_job, tmp_path, request):
+    result = run_with(short_job, tmp_path, request, operate(tmp_path, ({"cmd": "estop"}, None)), at=800)
+    assert result.loop.outcome == "stopped"
+    frames = read_frames(tmp_path)
+    cycles, pending = [], {}
+    for cob, data in frames:
+        if 0x201 <= cob <= 0x203:
+            pending[cob - 0x200] = struct.unpack("<Hi", data)[0]
+        elif cob == 0x080:
+            cycles.append(dict(pending))
+            pending = {}
+    words = [sorted(set(c.values())) for c in cycles]
+    first = next(i for i, w in enumerate(words) if 0x0002 in w)
+    assert words[first] == [0x0002] and set(cycles[first]) == set(NODES)        # all three, the same cycle
+    assert all(w == [0x000F] for w in words[:first]) and all(w == [0x0002] for w in words[first:])
+    feedback = np.genfromtxt(tmp_path / "feedback.csv", delimiter=",", names=True)
+    assert np.all(feedback["state"][first:] == 6) and first < len(short_job_targets(short_job, tmp_path))
+
+
+def short_job_targets(job, directory):
+    start = json.loads((directory / "summary.json").read_text())["start_pose"]
+    return check_job(job, np.array(start), keep_stream=True).validation.targets

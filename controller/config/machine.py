@@ -106,7 +106,7 @@ class Bus:
     controller_node_id: int | None = None           # the controller's heartbeat, None: none
     controller_heartbeat_period: float = 0.1        # s; each drive consumes it (0x1016)
     nmt_reset: str = "communication"                # at bring-up: communication, node or none
-    simulated_drives: bool = False                  # `run` starts simulated drives on the bus
+    simulated_drives: bool = False                  # on the local bus, `run` starts simulated drives
 
 
 @dataclass(frozen=True)

@@ -94,12 +94,18 @@ class CommandQueue:
     def submit(self, code: Code, value: float = 0.0, reason: str = "", signum: int | None = None) -> None:
         self._pending.append((Code(code), float(value), reason, signum))
 
-    def forward(self) -> bool:
-        """Write the next command if the servo has taken the last one (True if one was written)."""
+    @property
+    def written(self) -> int:
+        """The number of the command written last."""
+        return self._written
+
+    def forward(self) -> tuple | None:
+        """Write the next command if the servo has taken the last one: the command written, or None."""
         if not self._pending or self.echoed() < self._written:
-            return False
-        self._written = send_command(self.slot, *self._pending.popleft())
-        return True
+            return None
+        command = self._pending.popleft()
+        self._written = send_command(self.slot, *command)
+        return command
 
 
 def slot_status(status: Slot) -> StatusSource:

@@ -359,7 +359,10 @@ class _Requests:
                 self.queue.submit(Code.STOP, 0.0, reason, signum)
             elif signum is not None:
                 self.queue.submit(Code.ABORT, 0.0, f"{reason} again during the controlled stop ({self.first})")
-        self.queue.forward()
+        written = self.queue.forward()
+        if written is not None:
+            log.info("command to the servo: %s %g (number %d)", written[0].name.lower(), written[1],
+                     self.queue.written)
 
 
 @contextmanager
@@ -388,12 +391,12 @@ def _tool_events(check: StreamCheck) -> list[dict]:
 
 def simulated_here(machine: Machine, interface: str, channel: str) -> bool:
     """Whether this run starts simulated drives in a process of their own: the machine file asks
-    for them (`bus.simulated_drives`) on its own interface (another, from --bus, has whatever
-    drives answer) and, on the local bus, nothing is on the channel yet (an `orthoglide
-    sim-drives` there keeps its drives, and their positions, between commands)."""
-    if interface not in CROSS_PROCESS or not machine.bus.simulated_drives or interface != machine.bus.interface:
-        return False
-    return interface != "local" or not localbus.occupied(str(channel))
+    for them (`bus.simulated_drives`) on the local bus, its own interface (on any other the
+    drives are whatever answers: real ones, or `orthoglide sim-drives`), and nothing is on the
+    channel yet (an `orthoglide sim-drives --bus local` keeps its drives, and their positions,
+    between commands)."""
+    return (interface == "local" == machine.bus.interface and machine.bus.simulated_drives
+            and not localbus.occupied(str(channel)))
 
 
 def bus_arguments(machine: Machine, interface: str, channel: str | int) -> dict:

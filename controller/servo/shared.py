@@ -23,12 +23,14 @@ aligned 8-byte word, read and written whole.
 
 from __future__ import annotations
 
+import time
 from multiprocessing import shared_memory
 
 import numpy as np
 
 _COUNTERS = np.dtype([("head", "<u8"), ("reserved", "<u8"), ("tail", "<u8")])
 _SEQUENCE = np.dtype("<u8")
+_SPINS = 10                   # tries of a slot's copy before each further one yields the processor
 
 
 class _Block:
@@ -175,10 +177,14 @@ class Slot(_Block):
     def read(self, out: np.ndarray, attempts: int = 1000) -> int:
         """Copy the record whole into `out` (a 0-d array of the dtype); its sequence number.
 
-        Retries a copy that a write overlapped; after `attempts` it gives up with -1
-        (the writer is writing faster than a copy takes, or died mid-write).
+        Retries a copy that a write overlapped, yielding the processor after `_SPINS` tries
+        (a writer that is a thread of this process finishes its write only when it gets the
+        GIL back); after `attempts` it gives up with -1 (the writer is writing faster than
+        a copy takes, or died mid-write).
         """
-        for _ in range(attempts):
+        for attempt in range(attempts):
+            if attempt >= _SPINS:
+                time.sleep(0)                   # a writer in this process needs the GIL to finish
             before = self.sequence
             if before & 1:
                 continue
