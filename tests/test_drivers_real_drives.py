@@ -143,7 +143,8 @@ def test_epos4_dcf_sends_three_tpdos_per_sync_out_of_the_box(benches):
 @pytest.mark.parametrize("path", [[EPOS4, IPOS], IPOS], ids=["epos4+ipos-like", "ipos-like"])
 def test_bring_up_disables_every_other_pdo_and_the_bus_carries_what_the_load_counts(benches, path):
     bench = benches(path)
-    group = bench.open_group()
+    # a consumer time of 0.3 s: a collector pause of the whole test run must not lose a beat here
+    group = bench.open_group(controller_heartbeat_period=0.1)
     counts = group.bring_up()
     group.feedback.reset()
     bench.frames()
@@ -161,11 +162,11 @@ def test_bring_up_disables_every_other_pdo_and_the_bus_carries_what_the_load_cou
     per_cycle = group.frames_per_cycle()
     assert sum(frame_bits(len(d)) for _, d, _ in cyclic) == 600 * cycle_bits(per_cycle[:1 + 2 * len(NODES)])
     elapsed = window[-1][2] - window[0][2]
-    for cob_id, period in [(frames.HEARTBEAT + n, 0.05) for n in NODES] + [(frames.HEARTBEAT + CONTROLLER, 0.02)]:
+    for cob_id, period in [(frames.HEARTBEAT + n, 0.05) for n in NODES] + [(frames.HEARTBEAT + CONTROLLER, 0.1)]:
         beats = sum(f[0] == cob_id for f in window)
         # the producers are threads: a late wake-up loses a beat now and then, never the period
         assert abs(beats - elapsed / period) <= max(2, 0.1 * elapsed / period), (cob_id, beats, elapsed)
-    assert [rate for _, rate in per_cycle[1 + 2 * len(NODES):]] == pytest.approx([0.02, 0.02, 0.05])
+    assert [rate for _, rate in per_cycle[1 + 2 * len(NODES):]] == pytest.approx([0.02, 0.02, 0.01])
     assert group.feedback.received_cycle.tolist() == [599, 599]
 
 
