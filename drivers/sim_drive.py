@@ -802,8 +802,7 @@ class SimulatedDrivesProcess:
 
 def _serve_simulated(interface, channel, node_ids, options, ready, done, parent) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)        # the controller decides when they stop
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    die_with(parent)                                    # and they end with it
+    die_with(parent)                                    # and they end with it (SIGTERM's default)
     with SimulatedDrives(interface, channel, node_ids, **options):
         ready.set()
         done.wait()
