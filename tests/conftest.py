@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -56,3 +57,12 @@ strategy: optimal
 path:
   - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10.0}
 """
+
+
+@pytest.fixture
+def runtime_dir(monkeypatch):
+    """XDG_RUNTIME_DIR (where the local bus keeps its sockets) in a short new folder: a Unix
+    socket's path has at most 107 bytes."""
+    with tempfile.TemporaryDirectory(prefix="lb") as directory:
+        monkeypatch.setenv("XDG_RUNTIME_DIR", directory)
+        yield directory

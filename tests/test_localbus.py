@@ -19,14 +19,6 @@ CONTEXT = multiprocessing.get_context("spawn")
 
 
 @pytest.fixture
-def runtime_dir(monkeypatch):
-    """A short folder: a Unix socket's path has at most 107 bytes."""
-    with tempfile.TemporaryDirectory(prefix="lb") as directory:
-        monkeypatch.setenv("XDG_RUNTIME_DIR", directory)
-        yield directory
-
-
-@pytest.fixture
 def channel(runtime_dir, request):
     return request.node.name[5:25]
 

@@ -10,16 +10,15 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
-import can
 import numpy as np
 import pytest
 
 from orthoglide.config.job import load_job
 
+from bench import NODES, Bench, kill_controller, start_controller, wait_for_motion
 from conftest import machine_text
 from runcheck import (check_feedback_followed, check_startup_sequence, check_targets_are_the_validated_setpoints,
                       read_frames, rpdo_targets)
@@ -27,7 +26,6 @@ from runcheck import (check_feedback_followed, check_startup_sequence, check_tar
 pytestmark = pytest.mark.vcan
 
 CHANNEL = "vcan0"
-NODES = (1, 2, 3)
 JOB = """machine: machine.yaml
 strategy: optimal
 path:
@@ -35,85 +33,29 @@ path:
 """
 
 
-def orthoglide(*args: str) -> list[str]:
-    return [sys.executable, "-m", "orthoglide", *args]
+# the default machine at a 20 ms cycle, the drives given 1 s to answer (the guest is slow)
+VCAN_MACHINE = {"interface:": "interface: socketcan", "channel:": f"channel: {CHANNEL}",
+                "cycle_time:": "cycle_time: 0.02", "waypoint_interval:": "waypoint_interval: 0.02",
+                "heartbeat_period:": "heartbeat_period: 0.5",
+                "controller_heartbeat_period:": "controller_heartbeat_period: 0.5",
+                "feedback_timeout_cycles:": "feedback_timeout_cycles: 50"}
 
 
 @pytest.fixture
 def job_path(job_files):
-    machine = machine_text(**{"interface:": "interface: socketcan", "channel:": f"channel: {CHANNEL}",
-                              "cycle_time:": "cycle_time: 0.02", "waypoint_interval:": "waypoint_interval: 0.02",
-                              "heartbeat_period:": "heartbeat_period: 0.5",
-                              "controller_heartbeat_period:": "controller_heartbeat_period: 0.5",
-                              "feedback_timeout_cycles:": "feedback_timeout_cycles: 50"})
-    return job_files(JOB, machine)
-
-
-class Bench:
-    """The processes of one test: simulated drives (one process per drive) and a capture."""
-
-    def __init__(self, directory: Path, machine_file: Path):
-        self.directory = directory
-        self.capture = directory / "capture.log"
-        self.processes: dict[str, subprocess.Popen] = {}
-        self._start("capture", [sys.executable, "-m", "can.logger", "-i", "socketcan", "-c", CHANNEL,
-                                "-f", str(self.capture)])
-        time.sleep(1.0)
-        for node in NODES:
-            self._start(f"drive{node}", orthoglide("sim-drives", "--bus", "socketcan", "--channel", CHANNEL,
-                                                    "--nodes", str(node), "--machine", str(machine_file)))
-        self._wait_for_boot()
-
-    def _start(self, name: str, command: list[str]) -> None:
-        out = open(self.directory / f"{name}.out", "w")
-        self.processes[name] = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
-
-    def _wait_for_boot(self, timeout: float = 60.0) -> None:
-        """Until every drive process has said something on vcan0 (boot-up or heartbeat)."""
-        heard: set[int] = set()
-        end = time.monotonic() + timeout
-        with can.Bus(interface="socketcan", channel=CHANNEL) as bus:
-            while heard != set(NODES) and time.monotonic() < end:
-                msg = bus.recv(0.5)
-                if msg is not None and msg.arbitration_id - 0x700 in NODES:
-                    heard.add(msg.arbitration_id - 0x700)
-        if heard != set(NODES):
-            raise AssertionError("the simulated drives did not come up on vcan0: " +
-                                 " | ".join((self.directory / f"drive{n}.out").read_text()[-300:] for n in NODES))
-
-    def stop(self) -> None:
-        for name, process in self.processes.items():
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-        for process in self.processes.values():
-            try:
-                process.wait(30)
-            except subprocess.TimeoutExpired:
-                process.kill()
+    return job_files(JOB, machine_text(**VCAN_MACHINE))
 
 
 @pytest.fixture
 def bench(tmp_path, job_path):
-    bench = Bench(tmp_path, job_path.parent / "machine.yaml")
+    bench = Bench(tmp_path, job_path.parent / "machine.yaml", "socketcan", CHANNEL)
     yield bench
     bench.stop()
 
 
 def start_run(tmp_path: Path, job_path: Path) -> subprocess.Popen:
-    return subprocess.Popen(orthoglide("run", str(job_path), "--bus", "socketcan", "--channel", CHANNEL,
-                                       "--log", str(tmp_path / "run"), "--no-realtime"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def wait_for_motion(run_dir: Path, cycles: int, timeout: float = 120.0) -> None:
-    """Until the run's feedback log has `cycles` rows (it is flushed while the job runs)."""
-    end = time.monotonic() + timeout
-    feedback = run_dir / "feedback.csv"
-    while time.monotonic() < end:
-        if feedback.exists() and feedback.read_text().count("\n") > cycles:
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"the run did not reach cycle {cycles}")
+    return start_controller("run", str(job_path), "--bus", "socketcan", "--channel", CHANNEL,
+                            "--log", str(tmp_path / "run"), "--no-realtime")
 
 
 def test_job_runs_across_processes_on_vcan0(tmp_path, job_path, bench):
@@ -180,8 +122,7 @@ def test_drives_leave_operation_enabled_by_themselves_when_the_controller_is_kil
 
     run = start_run(tmp_path, job_path)
     wait_for_motion(tmp_path / "run", 40)
-    run.kill()
-    run.wait(30)
+    kill_controller(run)
     killed = time.monotonic()
     time.sleep(1.5 + 3.0)                    # the consumer time, and the guest's slowness
     network = canopen.Network()

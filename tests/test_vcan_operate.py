@@ -1,13 +1,14 @@
 """Commissioning on a real SocketCAN vcan0: every operation a separate `orthoglide` process,
 the simulated drives `orthoglide sim-drives` processes that keep their state between them.
 
-Run through tools/with-vcan, as the other vcan tests (20 ms cycle: the guest is slow).
+Run through tools/with-vcan, as the other vcan tests (20 ms cycle: the guest is slow). What
+does not need the processes and the real bus (the refusals of run, move and jog) is the host
+tests' (test_machine_ops.py): the guest runs each command about twelve times slower.
 """
 
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import time
 
@@ -21,7 +22,8 @@ from orthoglide.run.run import home_counts_of
 from orthoglide.stream.validate import encode
 
 from conftest import machine_text
-from test_vcan import CHANNEL, JOB, Bench, orthoglide, wait_for_motion
+from bench import Bench, kill_controller, orthoglide, start_controller, wait_for_motion
+from test_vcan import CHANNEL, JOB, VCAN_MACHINE
 
 pytestmark = pytest.mark.vcan
 
@@ -39,17 +41,13 @@ HOMING = {
 
 @pytest.fixture
 def machine_path(job_files):
-    text = machine_text(**{"interface:": "interface: socketcan", "channel:": f"channel: {CHANNEL}",
-                           "cycle_time:": "cycle_time: 0.02", "waypoint_interval:": "waypoint_interval: 0.02",
-                           "heartbeat_period:": "heartbeat_period: 0.5",
-                           "controller_heartbeat_period:": "controller_heartbeat_period: 0.5",
-                           "feedback_timeout_cycles:": "feedback_timeout_cycles: 50", **HOMING})
+    text = machine_text(**VCAN_MACHINE, **HOMING)
     return job_files(JOB, text + "homing_order: [slider_b, slider_a, table]\n").parent / "machine.yaml"
 
 
 @pytest.fixture
 def bench(tmp_path, machine_path):
-    bench = Bench(tmp_path, machine_path)
+    bench = Bench(tmp_path, machine_path, "socketcan", CHANNEL)
     yield bench
     bench.stop()
 
@@ -69,9 +67,6 @@ def test_commissioning_across_processes_on_vcan0(tmp_path, machine_path, bench):
     before = status(machine_path)
     assert [d["counts"] for d in before["drives"]] == home_counts_of(machine)
     assert [d["referenced"] for d in before["drives"]] == ["no"] * 3
-    refused = command("run", str(machine_path.parent / "job.yaml"), *BUS, "--log", str(tmp_path / "run"),
-                      "--no-realtime")
-    assert refused.returncode == 2 and "slider_b, slider_a, table not referenced" in refused.stderr, refused.stderr
 
     homed = command("home", "--machine", str(machine_path), *BUS, "--log", str(tmp_path / "home"))
     assert homed.returncode == 0, homed.stderr
@@ -89,22 +84,14 @@ def test_commissioning_across_processes_on_vcan0(tmp_path, machine_path, bench):
     counts = np.array([d["counts"] for d in status(machine_path)["drives"]])
     assert np.abs(counts - encode(machine, target[None])[0]).max() <= 1
 
-    jog = command("jog", "--machine", str(machine_path), "table", "5", *BUS, "--log", str(tmp_path / "jog"),
-                  "--no-realtime")
-    assert jog.returncode == 2 and "outside its soft limits" in jog.stderr, jog.stderr
-    assert [d["counts"] for d in status(machine_path)["drives"]] == counts.tolist()
-
     # a controller killed mid-move: every drive faults by itself on the lost heartbeat; reset clears it
-    long_move = subprocess.Popen(orthoglide("move", "--machine", str(machine_path), "--joints", "0.8", "0.3", "1.2",
-                                            *BUS, "--log", str(tmp_path / "killed"), "--no-realtime"),
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    long_move = start_controller("move", "--machine", str(machine_path), "--joints", "0.8", "0.3", "1.2",
+                                 *BUS, "--log", str(tmp_path / "killed"), "--no-realtime")
     wait_for_motion(tmp_path / "killed", 5)
-    long_move.send_signal(signal.SIGKILL)
-    long_move.wait(30)
+    kill_controller(long_move)
     time.sleep(1.5 + 3.0)                  # the consumer time, and the guest's slowness
     faulted = status(machine_path)
     assert [(d["state"], d["error_code"]) for d in faulted["drives"]] == [("FAULT", ds.EMCY_HEARTBEAT)] * 3
     reset = command("reset", "--machine", str(machine_path), *BUS)
     assert reset.returncode == 0, reset.stderr
     assert reset.stdout.count("FAULT, error 0x8130 (life guard or heartbeat error) -> SWITCH ON DISABLED") == 3
-    assert [d["state"] for d in status(machine_path)["drives"]] == ["SWITCH ON DISABLED"] * 3

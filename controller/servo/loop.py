@@ -80,6 +80,12 @@ class StopRequest:
         elif signum is not None and self.abort is None:
             self.abort = f"{reason} again during the controlled stop ({self.reason})"
 
+    def once(self, reason: str, signum: int | None = None) -> None:
+        """Ask for the controlled stop, never for the abort, however often (and however
+        interleaved: a signal handler can interrupt its own earlier call) this comes."""
+        if self.reason is None:
+            self.reason, self.signal = reason, signum
+
 
 @dataclass(frozen=True)
 class AxisChecks:

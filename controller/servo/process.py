@@ -22,6 +22,7 @@ import gc
 import logging
 import multiprocessing
 import os
+import select
 import signal
 import sys
 import threading
@@ -153,7 +154,10 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
                 group.bring_down()
             except DriveError as exc:
                 log.error("bring-down: %s", exc)
-            conn.send(("result", result, [str(f) for f in group.faults.log], group.send_retries, cpu))
+            try:
+                conn.send(("result", result, [str(f) for f in group.faults.log], group.send_retries, cpu))
+            except OSError:                                      # the main process died: the stop was ours
+                log.warning("the run ended %s (%s) with the main process gone", result.outcome, result.reason)
     except BaseException as exc:
         reason = f"{type(exc).__name__} in the servo: {exc}"
         log.exception("%s", reason)
@@ -257,8 +261,12 @@ def _main(spec: ServoSpec, conn, parent: int) -> None:
     root.setLevel(logging.INFO)
     stop = StopRequest()
     signal.signal(signal.SIGINT, signal.SIG_IGN)       # Ctrl-C reaches the main process, which says stop
-    signal.signal(signal.SIGTERM, lambda *_: stop("the controller's main process died", signal.SIGTERM))
-    die_with(parent)                                   # SIGTERM: the stop above
+    # SIGTERM: the kernel's word that the main process died (PR_SET_PDEATHSIG, which comes again
+    # each time the orphan passes to another of the dying process's threads), or a service
+    # manager's: the stop on the path, once; Ctrl-C and its repeats reach the main process
+    signal.signal(signal.SIGTERM, lambda *_: stop.once("SIGTERM: the main process died or the system is stopping",
+                                                       signal.SIGTERM))
+    die_with(parent)
     cores = sorted(os.sched_getaffinity(0))
     if len(cores) > 1:
         os.sched_setaffinity(0, {cores[-1]})
@@ -280,19 +288,35 @@ class _LockedConnection:
 
 
 class _PipeHandler(logging.Handler):
+    """Log records to the main process; once it is gone, its warnings and errors to stderr,
+    as far as that never blocks."""
+
     def __init__(self, conn, lock: threading.Lock):
         super().__init__()
         self._conn, self._lock = conn, lock
+        self._main_gone = False
 
     def emit(self, record: logging.LogRecord) -> None:
-        try:
-            message = record.getMessage()
+        exc_text = logging.Formatter().formatException(record.exc_info) if record.exc_info else None
+        if not self._main_gone:
             state = {"name": record.name, "levelno": record.levelno, "levelname": record.levelname,
-                     "msg": message, "args": None, "created": record.created, "msecs": record.msecs,
-                     "exc_text": self.formatter.formatException(record.exc_info) if record.exc_info
-                     and self.formatter else (logging.Formatter().formatException(record.exc_info)
-                                              if record.exc_info else None)}
-            with self._lock:
-                self._conn.send(("log", state))
-        except Exception:
-            self.handleError(record)
+                     "msg": record.getMessage(), "args": None, "created": record.created, "msecs": record.msecs,
+                     "exc_text": exc_text}
+            try:
+                with self._lock:
+                    self._conn.send(("log", state))
+                return
+            except OSError:
+                self._main_gone = True
+        if record.levelno >= logging.WARNING:
+            _to_stderr(f"orthoglide servo: {record.levelname.lower()}: {record.getMessage()}\n")
+
+
+def _to_stderr(line: str) -> None:
+    """One line to stderr if it can take it now: a pipe nobody reads must not stop the servo."""
+    data = line.encode(errors="replace")[: select.PIPE_BUF]
+    try:
+        if select.select([], [2], [], 0)[1]:
+            os.write(2, data)
+    except OSError:
+        pass

@@ -1,0 +1,100 @@
+"""The servo process outlives a killed main process only to stop the machine: with the
+controller's main process SIGKILLed mid-job, the servo process (told by PR_SET_PDEATHSIG)
+brings every drive to rest on the path, within the limits, and disables it; no drive is
+left enabled, none faults on the lost heartbeat. On the local bus, every part a process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+
+from orthoglide.config.job import load_job
+from orthoglide.model import kinematics as kin
+from orthoglide.stream.validate import count_quantum, decode
+
+from bench import NODES, Bench, orthoglide, start_controller, wait_for_motion
+from conftest import machine_text
+from runcheck import read_frames, rpdo_targets
+
+CHANNEL = "main-killed"
+CENTRE, DIAMETER = np.array([0.1, 0.55]), 0.2
+JOB = f"""machine: machine.yaml
+strategy: optimal
+path:
+  - circle: {{centre: [{CENTRE[0]}, {CENTRE[1]}], diameter: {DIAMETER}, duration: 6.0}}
+"""
+
+
+def children(pid: int) -> list[int]:
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = open(f"/proc/{entry}/stat").read()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry))
+    return found
+
+
+def running(pid: int) -> bool:
+    """Alive and not a zombie (an orphan's exit is reaped by whatever init the machine has)."""
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def wait_gone(pids: list[int], timeout: float = 30.0) -> None:
+    end = time.monotonic() + timeout
+    while any(running(p) for p in pids):
+        assert time.monotonic() < end, "a process of the controller outlived its main process"
+        time.sleep(0.05)
+
+
+def test_a_killed_main_process_leaves_the_servo_process_to_stop_on_the_path_and_disable(runtime_dir, job_files,
+                                                                                        tmp_path):
+    job_path = job_files(JOB, machine_text(**{"channel:": f"channel: {CHANNEL}",
+                                             "simulated_drives:": "simulated_drives: false"}))
+    machine = load_job(job_path).machine
+    bench = Bench(tmp_path, job_path.parent / "machine.yaml", "local", CHANNEL)
+    try:
+        run = start_controller("run", str(job_path), "--log", str(tmp_path / "run"), "--no-realtime")
+        wait_for_motion(tmp_path / "run", 1500)
+        helpers = children(run.pid)                          # the servo process (and multiprocessing's tracker)
+        assert helpers
+        run.send_signal(signal.SIGKILL)
+        run.wait(30)
+        killed_at = time.monotonic()
+        wait_gone(helpers)
+        stopped_in = time.monotonic() - killed_at
+        said = run.stderr.read()
+        status = subprocess.run(orthoglide("status", "--machine", str(job_path.parent / "machine.yaml"), "--json"),
+                                capture_output=True, text=True, timeout=60)
+        assert status.returncode == 0, status.stderr
+    finally:
+        bench.stop()
+    assert "the run ended stopped (SIGTERM: the main process died" in said, said
+    drives = json.loads(status.stdout)["drives"]
+    assert [(d["state"], d["error_code"]) for d in drives] == [("SWITCH ON DISABLED", 0)] * 3
+    sent = rpdo_targets(read_frames(tmp_path, bench.capture), NODES)
+    cycles = round(6.0 / machine.motion.cycle_time)
+    assert 1500 < len(sent) < cycles                          # the job did not run to its end
+    assert stopped_in < 10.0
+    # the stop stayed on the circle and within every joint's limits, and ended at rest
+    rho = decode(machine, sent)
+    tool = kin.forward(machine.geometry, rho, kin.joint_assembly_mode(machine.geometry, rho))
+    on_path = np.abs(np.linalg.norm(tool - CENTRE, axis=1) - DIAMETER / 2) <= machine.motion.path_tolerance
+    approached = int(np.argmax(on_path))                      # the run begins with the move to the path
+    assert 0 < approached < 1500 and on_path[approached:].all()
+    dt = machine.motion.cycle_time
+    for order, limit in ((1, machine.max_velocity), (2, machine.max_acceleration), (3, machine.max_jerk)):
+        rate = np.abs(np.diff(rho, n=order, axis=0)) / dt ** order
+        assert np.all(rate <= limit + 2 ** order * count_quantum(machine) / dt ** order), order
+    np.testing.assert_array_equal(sent[-20:], np.broadcast_to(sent[-1], (20, 3)))
