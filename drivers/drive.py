@@ -421,7 +421,7 @@ class DriveGroup:
                                                   frames.encode_heartbeat(ds.NMT_OPERATIONAL))
                                    if controller_node_id is not None else None)
         self._heartbeat_every = 0
-        self._cycles = 0
+        self._cycles, self._beat_period = 0, -1
 
     def frames_per_cycle(self) -> tuple:
         """Every frame this configuration puts on the bus, per cycle (see `busload.csp_frames`)."""
@@ -520,7 +520,7 @@ class DriveGroup:
         """
         heartbeat = self._heartbeat is not None
         self.close()
-        self._cycles = 0
+        self._cycles, self._beat_period = 0, -1
         self._heartbeat_every = (max(1, round(self.controller_heartbeat_period / self.cycle_time))
                                  if heartbeat else 0)
         try:
@@ -529,9 +529,14 @@ class DriveGroup:
             self._heartbeat_every = 0
             self.open(heartbeat=heartbeat)
 
-    def send_targets(self, targets: np.ndarray, controlword: int = ds.CW_ENABLE_OPERATION) -> None:
+    def send_targets(self, targets: np.ndarray, controlword: int = ds.CW_ENABLE_OPERATION,
+                     cycle: int | None = None) -> None:
         """One cycle on the bus: every drive's RPDO1 carrying its target (counts), SYNC, and
         every `controller_heartbeat_period` the controller's heartbeat.
+
+        `cycle` is the cycle's index on the clock's grid (None: the calls are counted): the
+        heartbeat goes out in the first cycle sent of each heartbeat period, so a loop that
+        misses cycles still beats at the period, and one that stalls does not beat at all.
 
         A frame the bus refuses with `can.CanOperationError` (on SocketCAN: ENOBUFS, or
         "Transmit buffer full", when the adapter's transmit queue is full) is sent again
@@ -549,8 +554,10 @@ class DriveGroup:
             self._send(msg)
         self._send(self.sync)
         if self._heartbeat_every:
-            if self._cycles % self._heartbeat_every == 0:
+            period = (self._cycles if cycle is None else cycle) // self._heartbeat_every
+            if period != self._beat_period:
                 self._send(self._heartbeat_message)
+                self._beat_period = period
             self._cycles += 1
 
     def receive(self) -> None:

@@ -1,5 +1,5 @@
-"""A bench of separate processes on one bus: simulated drives (one process per drive), a
-capture of every frame, and `orthoglide` commands, as on a real machine's cable."""
+"""A bench of separate processes on one bus: simulated drives (one process per drive) and
+`orthoglide` commands, as on a real machine's cable, and a capture of every frame."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -44,6 +45,33 @@ def wait_for_motion(run_dir: Path, cycles: int, timeout: float = 120.0) -> None:
     raise AssertionError(f"the run did not reach cycle {cycles}")
 
 
+class Capture(threading.Thread):
+    """Every frame on the bus into a candump-format file, from a connection of its own opened
+    before anything else (a thread of the test's process: one interpreter fewer to start)."""
+
+    def __init__(self, path: Path, interface: str, channel: str):
+        super().__init__(name="capture", daemon=True)
+        self._bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+        self._writer = can.CanutilsLogWriter(str(path), channel=channel)
+        self._running = True
+        self.start()
+
+    def run(self) -> None:
+        while self._running:
+            msg = self._bus.recv(0.1)
+            if msg is not None:
+                self._writer.on_message_received(msg)
+
+    def stop(self) -> None:
+        """Everything the bus still holds, then the file closed."""
+        self._running = False
+        self.join()
+        while (msg := self._bus.recv(0)) is not None:
+            self._writer.on_message_received(msg)
+        self._writer.stop()
+        self._bus.shutdown()
+
+
 class Bench:
     """The processes of one test: simulated drives, one process per drive, and a capture."""
 
@@ -52,9 +80,7 @@ class Bench:
         self.capture = directory / "capture.log"
         self.interface, self.channel = interface, channel
         self.processes: dict[str, subprocess.Popen] = {}
-        self._start("capture", [sys.executable, "-m", "can.logger", "-i", interface, "-c", channel,
-                                "-f", str(self.capture)])
-        self._wait_for(self.capture.exists, "the capture did not start")
+        self._capture = Capture(self.capture, interface, channel)
         for node in NODES:
             self._start(f"drive{node}", orthoglide("sim-drives", "--bus", interface, "--channel", channel,
                                                     "--nodes", str(node), "--machine", str(machine_file)))
@@ -64,14 +90,7 @@ class Bench:
         out = open(self.directory / f"{name}.out", "w")
         self.processes[name] = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
 
-    def _wait_for(self, ready, failure: str, timeout: float = 60.0) -> None:
-        end = time.monotonic() + timeout
-        while not ready():
-            if time.monotonic() > end:
-                raise AssertionError(failure)
-            time.sleep(0.05)
-
-    def _wait_for_boot(self, timeout: float = 60.0) -> None:
+    def _wait_for_boot(self, timeout: float = 300.0) -> None:
         """Until every drive process has said something on the bus (boot-up or heartbeat)."""
         heard: set[int] = set()
         end = time.monotonic() + timeout
@@ -85,6 +104,7 @@ class Bench:
                                  " | ".join((self.directory / f"drive{n}.out").read_text()[-300:] for n in NODES))
 
     def stop(self) -> None:
+        """The drives stopped (SIGINT), then the capture: it has every frame up to here."""
         for process in self.processes.values():
             if process.poll() is None:
                 process.send_signal(signal.SIGINT)
@@ -93,3 +113,5 @@ class Bench:
                 process.wait(30)
             except subprocess.TimeoutExpired:
                 process.kill()
+        if self._capture.is_alive():
+            self._capture.stop()

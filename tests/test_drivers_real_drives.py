@@ -170,6 +170,27 @@ def test_bring_up_disables_every_other_pdo_and_the_bus_carries_what_the_load_cou
     assert group.feedback.received_cycle.tolist() == [599, 599]
 
 
+def test_the_controllers_heartbeat_keeps_its_period_on_the_grid_when_the_loop_misses_cycles(benches):
+    """In the cyclic phase the loop sends the heartbeat in the first cycle it sends of each
+    period of the clock's grid: missed cycles do not stretch the period (a slow loop is not
+    a dead one), and cycles that are never sent carry no beat."""
+    bench = benches([EPOS4, IPOS])
+    group = bench.open_group(controller_heartbeat_period=0.01)           # 10 cycles of 1 ms
+    counts = group.bring_up()
+    bench.frames()
+    sent = [0, 1, 2, 9, 10, 25, 26, 47, 50, 51]                          # grid cycles a slow loop sent
+    with group.cyclic():
+        for cycle in sent:
+            group.send_targets(counts, cycle=cycle)
+    seen = [cob for cob, _, _ in bench.frames()]
+    group.bring_down()
+    syncs = [i for i, cob in enumerate(seen) if cob == frames.SYNC]
+    assert len(syncs) == len(sent)
+    beats = [i for i, cob in enumerate(seen[:syncs[-1]]) if cob == frames.HEARTBEAT + CONTROLLER]
+    beaten = [sent[max(k for k, at in enumerate(syncs) if at < beat)] for beat in beats]
+    assert beaten == [0, 10, 25, 47, 50]
+
+
 def test_bring_up_writes_the_disables_the_tpdo1_timers_and_the_watchdogs(benches):
     bench = benches([EPOS4, IPOS])
     group = bench.open_group()

@@ -220,7 +220,7 @@ def checked_stream(job: Job, start_pose: np.ndarray | None, *, keep: bool = Fals
             scale = slower(scale, needed, planned_duration, machine)
         elif isinstance(followed, sp.Stretched):
             log.info("%s", followed)
-            scale = slower(scale, max(needed, 1.01), planned_duration, machine)
+            scale = slower(scale, max(needed, followed.needed), planned_duration, machine)
         elif followed is not None or refused is not None:
             raise followed or refused
         else:

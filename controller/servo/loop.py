@@ -300,7 +300,7 @@ class ServoLoop:
                         if at_rest > HOLD_CYCLES:
                             break
                     tau = min(tau + rate, end) if rate else tau
-            drives.send_targets(target, controlword)
+            drives.send_targets(target, controlword, grid)
             sent[i & (history - 1)] = target
             # -- what the drives said about the cycles before ------------------------------
             drives.receive()

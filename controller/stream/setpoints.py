@@ -146,8 +146,8 @@ class Tracker:
     def rows(self, plan: Plan, first: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p, v, a) at samples first .. stop - 1, stop - 1 a waypoint and `first` the sample after
         the last row given (0 at the start); `plan` holds samples first - 2 .. stop + 1 (as far
-        as the path goes). `Stretched` if a segment cannot keep time (its `needed` is only a
-        floor: the caller knows the whole plan)."""
+        as the path goes). `Stretched` if a segment cannot keep time (its `needed` is an
+        estimate from that segment alone: the caller knows the whole plan)."""
         if stop - 1 != self.waypoint(stop - 1):
             raise ValueError(f"sample {stop - 1} is not a waypoint")
         velocity, acceleration = rates(plan.rho, plan.t)
@@ -173,7 +173,7 @@ class Tracker:
                 raise Stretched(f"segment at t = {at:.4f} s: {exc}", 1.01) from None
             if trajectory.duration > duration * (1 + 1e-9) + 1e-12:
                 raise Stretched(f"segment at t = {at:.4f} s stretched from {duration:.4f} to "
-                                f"{trajectory.duration:.4f} s", 1.01)
+                                f"{trajectory.duration:.4f} s", stretch_scale(trajectory.duration / duration))
             _keep_in_travel(trajectory, self.machine, at)
             out = slice(start + 1 - first, end + 1 - first)
             self.follower.sample(trajectory, self.cycle * np.arange(1, end - start + 1), p[out], v[out], a[out])
@@ -184,12 +184,23 @@ class Tracker:
         return p, v, a
 
 
+def stretch_scale(ratio: float) -> float:
+    """The time scale to try next for a segment Ruckig needs `ratio` times longer for.
+
+    Slowing the plan k times leaves a segment's cycles as they are and shrinks what they
+    must do: its displacement by about k, its end velocities by k, its accelerations by
+    k^2. The time the segment needs then falls as about k^-p with p between 1 and 2 (about
+    1.85 measured on a move from rest), so sqrt(ratio) rarely slows a job more than it
+    needs, and takes one or two tries where steps of a few percent took dozens."""
+    return max(1.01, ratio ** 0.5)
+
+
 def follow(plan: Plan, machine: Machine) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(p, v, a) at every cycle of a whole plan; `Stretched` if a segment cannot keep time."""
     try:
         return Tracker(machine, len(plan.t)).rows(plan, 0, len(plan.t))
     except Stretched as exc:
-        raise Stretched(str(exc), max(needed_time_scale(plan, machine), 1.01)) from None
+        raise Stretched(str(exc), max(needed_time_scale(plan, machine), exc.needed)) from None
 
 
 def _keep_in_travel(trajectory: Trajectory, machine: Machine, start: float) -> None:
