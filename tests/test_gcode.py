@@ -177,7 +177,7 @@ def test_the_shipped_example_plans_inside_its_area(capsys):
 
 # -- where errors point -------------------------------------------------------------------------
 
-BAD_LINE = "G1 X110 G41 F600"
+BAD_LINE = "G1 X110 G81 F600"
 INLINE_LAYOUTS = [
     ("literal block", "  program: |\n    G21 G90\n    G0 X100 Y500\n    " + BAD_LINE + "\n"),
     ("strip chomping and a comment", "  program: |-   # the slot\n    G21 G90\n    G0 X100 Y500\n"
@@ -196,20 +196,20 @@ INLINE_LAYOUTS = [
 def test_inline_program_errors_name_their_line_in_the_job_file(capsys, job_files, name, body):
     text = "# a G-code job\n" + HEAD + "gcode:\n" + body
     path = job_files(text)
-    check_error(capsys, path, path, line_of(text, BAD_LINE), "gcode", r"unsupported word G41 \(cutter radius compensation is not done here")
+    check_error(capsys, path, path, line_of(text, BAD_LINE), "gcode", r"unsupported word G81 \(canned cycles \(drilling\) are not done here\)")
 
 
 def test_file_program_errors_name_their_line_in_the_gcode_file(capsys, job_files):
     program = "%\n(slot)\nG21 G90\nG0 X100 Y500\n\nG1 X110 F600\n" + BAD_LINE + "\nM30\n%\n"
     path = job_files(HEAD + "gcode:\n  file: slot.ngc\n")
     (path.parent / "slot.ngc").write_text(program)
-    check_error(capsys, path, path.parent / "slot.ngc", 7, "gcode", r"unsupported word G41 \(cutter radius compensation is not done here")
+    check_error(capsys, path, path.parent / "slot.ngc", 7, "gcode", r"unsupported word G81 \(canned cycles \(drilling\) are not done here\)")
 
 
 def test_file_program_with_crlf_line_ends_names_the_same_lines(capsys, job_files):
     path = job_files(HEAD + "gcode: {file: slot.ngc}\n")
     (path.parent / "slot.ngc").write_bytes(b"G21\r\nG0 X100 Y500\r\n" + BAD_LINE.encode() + b"\r\n")
-    check_error(capsys, path, path.parent / "slot.ngc", 3, "gcode", r"unsupported word G41")
+    check_error(capsys, path, path.parent / "slot.ngc", 3, "gcode", r"unsupported word G81")
 
 
 def test_read_gcode_reports_lines_from_first_line():
@@ -226,9 +226,10 @@ PROGRAM_CASES = [
     ("other plane's arc", PREAMBLE + "G19 G2 Y10 Z5 J5 F600\n", "G19", r"unsupported word G19 \(only the XY plane"),
     ("dwell without P", PREAMBLE + "G4\n", "G4", r"G4 needs its dwell P in seconds, 0..3600$"),
     ("negative dwell", PREAMBLE + "G4 P-1\n", "G4", r"G4 needs its dwell P in seconds"),
-    ("cutter compensation", PREAMBLE + "G41 D1\n", "G41", r"unsupported word G41 \(cutter radius compensation is "
-                                                          r"not done here: give CAM's compensated toolpath \(G40\)\)$"),
-    ("G28", PREAMBLE + "G28\n", "G28", r"unsupported word G28 \(the G28 position is not known on this machine"),
+    ("cutter compensation without the tool", PREAMBLE + "G41 D1\n", "G41",
+     r"tool 1 has no diameter: give it in the job as gcode.tools: \{1: DIAMETER\} \(m\)$"),
+    ("G28 not stored", PREAMBLE + "G28\n", "G28", r"G28 has no stored position: give it in the job as gcode.g28: "
+                                                   r"\[x, y\] \(m, machine coordinates, as G53 moves\), or store one with G28.1$"),
     ("canned cycle", PREAMBLE + "G81 X1 Y1 Z-1 R1\n", "G81", r"unsupported word G81 \(canned cycles \(drilling\)"),
     ("G10", PREAMBLE + "G10 L2 P1 X0\n", "G10", r"unsupported word G10 \(offsets set from the program: give work "
                                                  r"offsets in the job \(gcode.work_offsets\)\)$"),
@@ -236,7 +237,7 @@ PROGRAM_CASES = [
     ("P on a line move", PREAMBLE + "G1 X110 P5 F600\n", "P5", r"P5: P belongs to G4 \(seconds\), G64"),
     ("Q without G64", PREAMBLE + "G1 X110 Q5 F600\n", "Q5", r"Q5: Q belongs to G64 \(merge tolerance\)$"),
     ("G64 Q without P", PREAMBLE + "G64 Q0.01\n", "G64", r"G64 Q0.01 needs its P \(the blend tolerance\) too$"),
-    ("D without compensation", PREAMBLE + "D1\n", "D1", r"D1: D belongs to G41 / G42, which are not done here$"),
+    ("D without compensation", PREAMBLE + "D1\n", "D1", r"D1: D belongs to G41 / G42 \(the tool\)"),
     ("work offset not given", PREAMBLE + "G55\n", "G55", r"G55 has no work offset: give it in the job as "
                                                          r"gcode.work_offsets.G55: \[x, y\] \(m\)$"),
     ("G53 incremental", PREAMBLE + "G91 G53 G0 X1\n", "G53", r"G53 moves in machine coordinates with G0 or G1 and G90 only$"),

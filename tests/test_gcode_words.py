@@ -123,3 +123,56 @@ def test_tool_events_reach_the_plan_at_their_sample_with_the_tool_at_rest_and_th
     still = np.all(np.abs(plan.xy - plan.xy[dwell]) < 1e-12, axis=1)
     held = int(np.sum(still[dwell:dwell + 600]))
     assert 500 <= held <= 502                          # 0.5 s of 1 ms cycles at rest, and the arrival
+
+
+def test_g28_and_g30_go_to_their_stored_positions_through_the_intermediate_point():
+    stored = {"G28": (0.0, 0.0), "G30": (300.0, 50.0)}        # mm, machine coordinates
+    program, _ = events("G28\nG0 X150 Y500\nG30 X120\nG91 G28 X0 Y0\n", stored=stored)
+    ends = [(s.start, s.end) for s in program.segments]
+    np.testing.assert_allclose(ends, [((0.1, 0.5), (0.0, 0.0)),          # G28: straight there
+                                      ((0.0, 0.0), (0.15, 0.5)),
+                                      ((0.15, 0.5), (0.12, 0.5)),        # G30 X120: via X120, then X only
+                                      ((0.12, 0.5), (0.3, 0.5)),
+                                      ((0.3, 0.5), (0.0, 0.0))], atol=1e-12)   # G91 G28 X0 Y0: from here
+    assert {s.feed for s in program.segments} == {0.1}               # rapids
+    offset, _ = events("G55 G28 X10 Y10\n", stored=stored, offsets={"G55": (50.0, 0.0)})
+    np.testing.assert_allclose([s.end for s in offset.segments], [(0.06, 0.01), (0.0, 0.0)], atol=1e-12)
+
+
+def test_g28_1_stores_where_the_tool_is_and_z_home_retracts_the_tool():
+    program, found = events("G1 X120 Y510 F600\nG28.1\nG1 X140\nG1 Z-1\nG28\n")
+    np.testing.assert_allclose(program.segments[-1].end, (0.12, 0.51), atol=1e-12)
+    assert found == [(2, "engage", None, 0.0), (3, "retract", None, 0.0)]
+    # G91 G28 Z0, as CAM writes it: Z home only, nothing moves in XY, no stored XY needed
+    lifted, found = events("G1 Z-1 F300\nG1 X110 F600\nG91 G28 Z0\nG90 G1 X120\n")
+    assert len(lifted.segments) == 2 and found == [(0, "engage", None, 0.0), (1, "retract", None, 0.0)]
+
+
+def test_g28_before_the_start_sets_it():
+    program = read_program("G21 G90\nG28\nG1 X110 Y500 F600\n", None, stored={"G28": (100.0, 500.0)})
+    np.testing.assert_allclose([program.segments[0].start, program.segments[0].end], [(0.1, 0.5), (0.11, 0.5)])
+
+
+@pytest.mark.parametrize("text,message", [
+    ("G28 G1 X10\n", r"G28 and G1 on one line: both use the axis words$"),
+    ("G28.1 X10\n", r"G28.1 stores where the tool is: it takes no axis words$"),
+    ("G30\n", r"G30 has no stored position: give it in the job as gcode.g30: \[x, y\]"),
+])
+def test_g28_g30_mistakes(text, message):
+    with pytest.raises(ConfigError, match=message):
+        events(text)
+
+
+def test_a_job_gives_tool_diameters_and_stored_positions(tmp_path):
+    from orthoglide.config.job import load_job
+    from orthoglide.data import shipped
+    (tmp_path / "job.yaml").write_text(
+        f"machine: {shipped('machine.yaml')}\nstrategy: fixed\n"
+        "gcode:\n  tools: {3: 0.006}\n  g28: [0.1, 0.52]\n  program: |\n    G21 G90\n    G0 X100 Y500\n"
+        "    T3 M6\n    G41\n    G1 X120 F600\n    G40\n    G0 X100 Y500\n    G28\n")
+    segments = load_job(tmp_path / "job.yaml").path.segments
+    np.testing.assert_allclose([segments[0].end, segments[-1].end], [(0.12, 0.503), (0.1, 0.52)], atol=1e-12)
+    (tmp_path / "job.yaml").write_text(
+        f"machine: {shipped('machine.yaml')}\ngcode:\n  tools: {{x: 0.006}}\n  program: G0 X1 Y1\n")
+    with pytest.raises(ConfigError, match=r"gcode.tools.x: a tool number is a whole number >= 0"):
+        load_job(tmp_path / "job.yaml")

@@ -15,14 +15,17 @@ The job's section is either
         G0 X100 Y530
         ...
 
-with an optional `rapid_feed` (m/s, default 0.1): the feed of G0 moves.
+with an optional `rapid_feed` (m/s, default 0.1): the feed of G0 moves; `work_offsets`
+(G54..G59), `tools` (diameters by tool number, for G41 / G42) and `g28`, `g30` (the
+stored positions), all in metres.
 
 What a program may say is the table in the README ("Writing a job"): the words of 2-D
 machining programs, each with its meaning on this machine (moves and arcs in XY as
 LinuxCNC reads them, Z as the tool engaged or not against the machine's `engage_z`,
-spindle, coolant, dwell, pauses, tools, work offsets, G53, G61 / G64 P Q), or refused with
-the reason in one line (other planes, cutter compensation, canned cycles, stored
-positions, parameters and expressions, subroutines, other axes). Modal words stay in
+spindle, coolant, dwell, pauses, tools, work offsets, G53, G61 / G64 P Q, cutter radius
+compensation as `orthoglide.config.cutter` does it, G28 / G30), or refused with the
+reason in one line (other planes, canned cycles, parameters and expressions,
+subroutines, other axes). Modal words stay in
 force from line to line as in real G-code. Spindle, coolant, engage, dwell, pause and
 tool-change words become `ToolEvent`s at the joint of the path where they happen.
 
@@ -49,12 +52,13 @@ import logging
 import math
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 from pathlib import Path as FilePath
 
 import yaml
 
+from orthoglide.config.cutter import LEFT, RIGHT, Compensation
 from orthoglide.config.limits import MAX_JOB_DURATION, MAX_MAGNITUDE
 from orthoglide.config.yamlfile import ConfigError, Section, read_text
 from orthoglide.model.path import EXACT_STOP, Arc, Blend, Line, Segment, ToolEvent
@@ -80,9 +84,11 @@ G_CODES = {
     0: ("motion mode", 0), 1: ("motion mode", 1), 2: ("motion mode", 2), 3: ("motion mode", 3),
     80: ("motion mode", None),
     4: ("non-modal", "dwell"), 53: ("non-modal", "machine coordinates"),
+    28: ("non-modal", "G28"), 30: ("non-modal", "G30"), 28.1: ("non-modal", "G28.1"), 30.1: ("non-modal", "G30.1"),
     17: ("plane", "XY"),
     20: ("units", "in"), 21: ("units", "mm"),
-    40: ("cutter compensation", "off"),
+    40: ("cutter compensation", None), 41: ("cutter compensation", LEFT), 42: ("cutter compensation", RIGHT),
+    41.1: ("cutter compensation", LEFT), 42.1: ("cutter compensation", RIGHT),
     43: ("tool length offset", "on"), 49: ("tool length offset", "off"),
     54: ("coordinate system", "G54"), 55: ("coordinate system", "G55"), 56: ("coordinate system", "G56"),
     57: ("coordinate system", "G57"), 58: ("coordinate system", "G58"), 59: ("coordinate system", "G59"),
@@ -104,11 +110,6 @@ VALUE_LETTERS = "XYZIJRFNPQSTHD"    # letters that carry a value, at most once a
 # Why a word is refused, by code (G18) or by letter (A): said after the word.
 REFUSED = {
     "G18": "only the XY plane, G17: this machine moves in XY", "G19": "only the XY plane, G17: this machine moves in XY",
-    "G41": "cutter radius compensation is not done here: give CAM's compensated toolpath (G40)",
-    "G42": "cutter radius compensation is not done here: give CAM's compensated toolpath (G40)",
-    "G41.1": "cutter radius compensation is not done here", "G42.1": "cutter radius compensation is not done here",
-    "G28": "the G28 position is not known on this machine: give the move to it (G53 G0 X Y)",
-    "G30": "the G30 position is not known on this machine: give the move to it (G53 G0 X Y)",
     "G93": "inverse-time feed: F is in units per minute (G94)", "G95": "feed per revolution: F is in units per minute",
     "G92": "coordinate offsets from the program: give work offsets in the job (gcode.work_offsets)",
     "G10": "offsets set from the program: give work offsets in the job (gcode.work_offsets)",
@@ -159,6 +160,11 @@ class _State:
     length_offset: bool = False             # G43 in force
     pending_retract: bool = False           # the line's move retracts the tool: an event after it
     pending_pause: str | None = None        # the line's M0 / M1: an event after its move
+    tools: dict[int, float] = field(default_factory=dict)     # mm: the job's tool diameters, by number
+    stored: dict[str, tuple[float, float]] = field(default_factory=dict)  # mm, machine: G28 / G30 positions
+    loaded: float | None = None             # the tool in the spindle: the T of the last M6
+    compensation: Compensation | None = None  # G41 / G42 in force
+    exit_from: tuple[float, float] | None = None  # m: where G40 left the tool, the next move's start
 
 
 @dataclass(frozen=True)
@@ -185,6 +191,19 @@ def read_gcode_section(section: Section, start: tuple[float, float] | None,
                 x, y = table.vector(name, 2)
                 offsets[name] = (x * 1000.0, y * 1000.0)
         table.done()
+    tools = {}
+    if "tools" in section:
+        table = section.section("tools")
+        for number in list(table.data):
+            if isinstance(number, bool) or not isinstance(number, int) or number < 0:
+                raise table.error(str(number), "a tool number is a whole number >= 0")
+            tools[number] = table.number(number, min=0.0, max=1.0, unit="m") * 1000.0
+        table.done()
+    stored = {}
+    for code in ("G28", "G30"):
+        position = section.vector(code.lower(), 2, None)
+        if position is not None:
+            stored[code] = (position[0] * 1000.0, position[1] * 1000.0)
     if "file" in section and "program" in section:
         raise section.error("program", "give either file or program, not both")
     if "file" in section:
@@ -202,7 +221,7 @@ def read_gcode_section(section: Section, start: tuple[float, float] | None,
         raise section.here_error("give the program as 'file: NAME' or inline as 'program: |'")
     section.done()
     return read_program(text, start, rapid_feed, file=file, first_line=first_line, offsets=offsets,
-                        engage_z=engage_z)
+                        engage_z=engage_z, tools=tools, stored=stored)
 
 
 def read_gcode(text: str, start: tuple[float, float] | None, rapid_feed: float = DEFAULT_RAPID_FEED,
@@ -213,11 +232,13 @@ def read_gcode(text: str, start: tuple[float, float] | None, rapid_feed: float =
 
 def read_program(text: str, start: tuple[float, float] | None, rapid_feed: float = DEFAULT_RAPID_FEED, *,
                  file: str = "<program>", first_line: int = 1, offsets: dict | None = None,
-                 engage_z: float = 0.0) -> Program:
+                 engage_z: float = 0.0, tools: dict | None = None, stored: dict | None = None) -> Program:
     """The segments and tool events of a G-code program; line i of `text` (0-based) is
-    reported as line `first_line + i` of `file`. `offsets`: mm, by G54..G59; `engage_z`: m."""
+    reported as line `first_line + i` of `file`. `offsets`: mm, by G54..G59; `engage_z`: m;
+    `tools`: diameters (mm) by tool number; `stored`: the G28 / G30 positions (mm, machine)."""
     state = _State(None if start is None else (float(start[0]) * 1000.0, float(start[1]) * 1000.0),
-                   {"G54": (0.0, 0.0), **(offsets or {})}, engage_z * 1000.0)
+                   {"G54": (0.0, 0.0), **(offsets or {})}, engage_z * 1000.0,
+                   tools=dict(tools or {}), stored=dict(stored or {}))
     segments: list[Segment] = []
     events: list[ToolEvent] = []
     lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
@@ -234,9 +255,8 @@ def read_program(text: str, start: tuple[float, float] | None, rapid_feed: float
     for index, raw in enumerate(lines):
         line_number = first_line + index
         words, ended = _words(raw, fail)
-        segment = _execute(words, state, rapid_feed, fail, event, segments)
-        if segment is not None:
-            segments.append(segment)
+        for segment in _execute(words, state, rapid_feed, fail, event, segments):
+            _add(segment, state, segments, fail)
         if state.pending_retract:
             event("retract")
             state.pending_retract = False
@@ -361,7 +381,8 @@ def _execute(words: list[Word], state: _State, rapid_feed: float, fail: Fail, ev
                                     "G4 (seconds), G64 (tolerance) or G2 / G3 (turns)"),
                                    ("Q", path_control == "blend", "G64 (merge tolerance)"),
                                    ("H", "tool length offset" in modes, "G43 (tool length offset)"),
-                                   ("D", False, "G41 / G42, which are not done here")):
+                                   ("D", modes.get("cutter compensation", (None, None))[1] is not None,
+                                    "G41 / G42 (the tool) or G41.1 / G42.1 (the diameter)")):
         if letter in values and not allowed:
             raise fail(f"{values[letter].text}: {letter} belongs to {where}")
 
@@ -383,6 +404,7 @@ def _execute(words: list[Word], state: _State, rapid_feed: float, fail: Fail, ev
         state.tool = values["T"].value
     if "tool change" in m_words:
         event("tool_change", state.tool)
+        state.loaded = state.tool
     if "spindle" in m_words:
         kind = m_words["spindle"][1]
         state.spindle = None if kind == "spindle_stop" else kind
@@ -395,6 +417,8 @@ def _execute(words: list[Word], state: _State, rapid_feed: float, fail: Fail, ev
         if "P" not in values or not 0 <= values["P"].value <= MAX_JOB_DURATION:
             raise fail(f"G4 needs its dwell P in seconds, 0..{MAX_JOB_DURATION:g}")
         event("dwell", hold=values["P"].value)
+    if "cutter compensation" in modes:
+        _cutter_compensation(*modes["cutter compensation"], values, state, segments, fail)
     if "coordinate system" in modes:
         name = modes["coordinate system"][1]
         if name not in state.offsets:
@@ -409,10 +433,70 @@ def _execute(words: list[Word], state: _State, rapid_feed: float, fail: Fail, ev
     if motion_word is not None:
         state.motion = motion_word[1]
 
-    segment = _move(values, modes, state, rapid_feed, fail, event, non_modal == "machine coordinates")
+    if non_modal in ("G28", "G30", "G28.1", "G30.1"):
+        moves = _stored_position(modes["non-modal"][0], values, modes, state, rapid_feed, fail, event)
+    else:
+        moves = [_move(values, modes, state, rapid_feed, fail, event, non_modal == "machine coordinates")]
     if "stopping" in m_words and m_words["stopping"][1] != "end":
         state.pending_pause = m_words["stopping"][1]
-    return segment
+    return [move for move in moves if move is not None]
+
+
+def _add(programmed: Segment, state: _State, segments: list[Segment], fail: Fail) -> None:
+    """Append a programmed move as the tool makes it: beside the contour under G41 / G42
+    (the previous segment's end may move back to an inside corner), from where G40 left
+    the tool for the move after it."""
+    if state.compensation is not None:
+        tool_at = tuple(float(v) for v in segments[-1].end) if segments else programmed.start
+        try:
+            replaced, moves = state.compensation.move(programmed, tool_at)
+        except ValueError as exc:
+            raise fail(str(exc)) from None
+        if replaced is not None:
+            segments[-1] = replaced
+        segments.extend(moves)
+        return
+    if state.exit_from is not None:
+        if isinstance(programmed, Arc):
+            raise fail("the move after G40 leaves the compensated path: it must be straight (G0 or G1), not an arc")
+        start, state.exit_from = state.exit_from, None
+        if math.dist(start, programmed.end) * 1000.0 < MIN_MOVE_MM:
+            return
+        programmed = Line(start, programmed.end, programmed.feed, programmed.blend)
+    segments.append(programmed)
+
+
+def _cutter_compensation(word: Word, side: int | None, values: dict[str, Word], state: _State,
+                         segments: list[Segment], fail: Fail) -> None:
+    """G40 off; G41 / G42 on with the diameter of tool D (or of the loaded tool) from the
+    job's `tools`, G41.1 / G42.1 with the diameter D itself (negative: the other side)."""
+    if side is None:
+        if state.compensation is not None and state.compensation.started and segments:
+            state.exit_from = tuple(float(v) for v in segments[-1].end)
+        state.compensation = None
+        return
+    if state.compensation is not None:
+        raise fail(f"{word.text} with cutter compensation already on ({state.compensation.name}): "
+                   "turn it off with G40 first")
+    d = values.get("D")
+    if word.value in (41.1, 42.1):
+        if d is None:
+            raise fail(f"{word.text} needs D, the tool's diameter")
+        diameter = _millimetres(d, state.units)
+    else:
+        tool = state.loaded if d is None else d.value
+        if d is not None and (d.value < 0 or d.value != int(d.value)):
+            raise fail(f"{d.text}: D is a tool number, a whole number >= 0")
+        if tool is None:
+            raise fail(f"{word.text} without D and no tool loaded (T M6): give D, the tool's number")
+        if int(tool) not in state.tools:
+            raise fail(f"tool {int(tool)} has no diameter: give it in the job as gcode.tools: "
+                       f"{{{int(tool)}: DIAMETER}} (m)")
+        diameter = state.tools[int(tool)]
+    if diameter < 0:
+        side, diameter = -side, -diameter
+    state.compensation = Compensation(side, diameter / 2000.0, word.code)
+    state.exit_from = None
 
 
 def _path_control(mode: str, values: dict[str, Word], units: str, fail: Fail) -> Blend | None:
@@ -442,16 +526,11 @@ def _move(values: dict[str, Word], modes: dict, state: _State, rapid_feed: float
     z_word = values.get("Z")
     if machine and (state.motion not in (0, 1) or state.incremental):
         raise fail("G53 moves in machine coordinates with G0 or G1 and G90 only")
+    if machine and state.compensation is not None:
+        raise fail(f"G53 with cutter compensation on ({state.compensation.name}): turn it off with G40 first")
     if z_word is not None:
-        z = (state.z or 0.0) + _millimetres(z_word, state.units) if state.incremental \
-            else _millimetres(z_word, state.units)
-        was = state.z is not None and state.z <= state.engage_z
-        now = z <= state.engage_z
-        state.z = z
-        if now and not was:
-            event("engage")                                  # at the start of the plunge or ramp
-        elif was and not now:
-            state.pending_retract = True                     # at the end of the retract or ramp
+        _set_z((state.z or 0.0) + _millimetres(z_word, state.units) if state.incremental
+               else _millimetres(z_word, state.units), state, event)
     if axes == [None, None]:
         if explicit is not None and explicit[1] in (2, 3) and "R" in values:
             raise fail(f"{explicit[0].text} {values['R'].text} needs its end point X and/or Y "
@@ -475,10 +554,7 @@ def _move(values: dict[str, Word], modes: dict, state: _State, rapid_feed: float
         _set_start(axes, state, name, offset, fail)
         return None
     here = state.position
-    target = tuple(here[axis] if word is None
-                   else here[axis] + _millimetres(word, state.units) if state.incremental
-                   else _millimetres(word, state.units) + offset[axis]
-                   for axis, word in enumerate(axes))
+    target = _target(axes, state, offset)
     if state.motion == 0:
         feed = rapid_feed
     elif state.feed is None:
@@ -492,6 +568,73 @@ def _move(values: dict[str, Word], modes: dict, state: _State, rapid_feed: float
             return None
         return Line(_metres(here), _metres(target), feed, state.blend)
     return _arc(here, target, values, state, feed, fail)
+
+
+def _target(axes: list[Word | None], state: _State, offset) -> tuple[float, float]:
+    """Where the axis words send the tool (mm, machine): absolute in the coordinate system
+    at `offset`, or incremental from here; an axis not named stays."""
+    here = state.position
+    return tuple(here[axis] if word is None
+                 else here[axis] + _millimetres(word, state.units) if state.incremental
+                 else _millimetres(word, state.units) + offset[axis]
+                 for axis, word in enumerate(axes))
+
+
+def _set_z(z: float, state: _State, event) -> None:
+    """Z (mm) as the tool engaged or not: going down past `engage_z` is an `engage` event at
+    the start of the line's move (a plunge or a ramp), going up a `retract` at its end;
+    None is Z home, above the work (the tool retracted)."""
+    was = state.z is not None and state.z <= state.engage_z
+    now = z is not None and z <= state.engage_z
+    state.z = z
+    if now and not was:
+        event("engage")
+    elif was and not now:
+        state.pending_retract = True
+
+
+def _stored_position(word: Word, values: dict[str, Word], modes: dict, state: _State, rapid_feed: float,
+                     fail: Fail, event) -> list[Segment]:
+    """G28 / G30 as LinuxCNC moves: a rapid to the intermediate point the axis words give
+    (in the coordinate system and distance mode in force), then a rapid to the stored
+    position (machine coordinates) of the named axes, or of all when none is named (Z's
+    is Z home: the tool retracted). G28.1 / G30.1 store where the tool is."""
+    code = word.code[:3]
+    named = [values.get(letter) for letter in "XYZ"]
+    if "motion mode" in modes and modes["motion mode"][1] is not None:
+        raise fail(f"{word.text} and {modes['motion mode'][0].text} on one line: both use the axis words")
+    if word.code.endswith(".1"):
+        if any(named):
+            raise fail(f"{word.text} stores where the tool is: it takes no axis words")
+        if state.position is None:
+            raise fail(f"{word.text} before the path's start is known: there is no position to store")
+        state.stored[code] = state.position
+        return []
+    if state.compensation is not None:
+        raise fail(f"{word.text} with cutter compensation on ({state.compensation.name}): turn it off with G40 first")
+    every = not any(named)
+    home_axes = [every or named[axis] is not None for axis in (0, 1)]
+    stored = state.stored.get(code)
+    if stored is None and any(home_axes):
+        raise fail(f"{word.text} has no stored position: give it in the job as gcode.{code.lower()}: [x, y] "
+                   f"(m, machine coordinates, as G53 moves), or store one with {code}.1")
+    if named[2] is not None:
+        _set_z((state.z or 0.0) + _millimetres(named[2], state.units) if state.incremental
+               else _millimetres(named[2], state.units), state, event)
+    if every or named[2] is not None:
+        _set_z(None, state, event)
+    if state.position is None:
+        if not all(home_axes):
+            raise fail(f"{word.text} moves only one axis, but the path has no start: begin with G0 X Y, "
+                       "or give the job a start")
+        state.position = stored                 # the start; the approach to it is the stream's
+        return []
+    here = state.position
+    waypoint = _target(named[:2], state, state.offsets[state.system])
+    final = tuple(stored[axis] if home_axes[axis] else waypoint[axis] for axis in (0, 1))
+    state.position = final
+    return [Line(_metres(a), _metres(b), rapid_feed, state.blend)
+            for a, b in ((here, waypoint), (waypoint, final)) if math.dist(a, b) >= MIN_MOVE_MM]
 
 
 def _set_start(axes: list[Word | None], state: _State, name: str, offset, fail: Fail) -> None:
