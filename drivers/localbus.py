@@ -81,13 +81,16 @@ class LocalBus(can.BusABC):
         LocalBus._count += 1
         self._path = self._directory / f"{os.getpid()}.{LocalBus._count}"
         self._poll = select.epoll()
+        self._joining = select.epoll()                    # the listener alone: a peer waits to be taken
         self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         self._peers: dict[int, socket.socket] = {}        # by file descriptor
+        self._sending: tuple = ()                         # the peers' items, for `send`
         try:
             self._listener.bind(str(self._path))
             self._listener.listen(16)
             self._listener.setblocking(False)
             self._poll.register(self._listener, select.EPOLLIN)
+            self._joining.register(self._listener, select.EPOLLIN)
             for name in sorted(os.listdir(self._directory)):
                 if name != self._path.name:
                     self._connect(self._directory / name)
@@ -111,10 +114,12 @@ class LocalBus(can.BusABC):
     def _add(self, peer: socket.socket) -> None:
         peer.setblocking(False)
         self._peers[peer.fileno()] = peer
+        self._sending = tuple(self._peers.items())
         self._poll.register(peer, select.EPOLLIN)
 
     def _drop(self, fd: int) -> None:
         peer = self._peers.pop(fd)
+        self._sending = tuple(self._peers.items())
         self._poll.unregister(peer)
         peer.close()
 
@@ -128,8 +133,9 @@ class LocalBus(can.BusABC):
         if len(data) > 8:
             raise can.CanOperationError("local bus: CAN FD frames are not carried")
         frame = _FRAME.pack(cob, len(data), data)
-        self._accept()
-        for fd, peer in tuple(self._peers.items()):
+        if self._joining.poll(0):
+            self._accept()
+        for fd, peer in self._sending:
             try:
                 peer.send(frame)
             except BlockingIOError:
@@ -192,6 +198,7 @@ class LocalBus(can.BusABC):
         for fd in tuple(self._peers):
             self._drop(fd)
         self._poll.close()
+        self._joining.close()
         self._listener.close()
         self._path.unlink(missing_ok=True)
 

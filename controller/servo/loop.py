@@ -307,17 +307,18 @@ class ServoLoop:
             drives.read_feedback(received, status, actual)
             fault = drives.poll_faults(time.monotonic())       # EMCY, heartbeat lost or NMT state
             if fault is None and estop_at is None:      # after an E-stop the drives leave OPERATION ENABLED
-                if i > timeout and i - received.min() > timeout:
+                oldest = int(received.min())
+                if i > timeout and i - oldest > timeout:
                     node = drives.node_ids[int(np.argmin(received))]
-                    fault = f"drive {node}: no feedback for {i - int(received.min())} cycles"
-                elif received.min() >= 0:
+                    fault = f"drive {node}: no feedback for {i - oldest} cycles"
+                elif oldest >= 0:
                     np.bitwise_and(status, running_mask, out=masked)
                     np.not_equal(masked, RUNNING, out=wrong)
                     if wrong.any():
                         axis = int(np.argmax(wrong))
                         fault = (f"drive {drives.node_ids[axis]} ({checks.names[axis]}): "
                                  f"{status_problem(status[axis], int(fatal[axis]))}")
-                    elif received.min() >= 1:
+                    elif oldest >= 1:
                         # a TPDO of cycle r reports the position sampled at SYNC r: the drive was
                         # then following the target of cycle r - 1
                         np.subtract(received, 1, out=followed)

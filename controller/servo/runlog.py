@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import struct
 import threading
 import time
 from pathlib import Path
@@ -67,6 +68,7 @@ class RunLogError(OSError):
 
 
 FRAME = np.dtype([("time", "<f8"), ("id", "<u4"), ("flags", "u1"), ("dlc", "u1"), ("data", "u1", 8)])
+_FRAME_RECORD = struct.Struct("<dIBB8s")        # FRAME, byte for byte
 _RECEIVED = 8                   # flags: bit 0 extended id, 1 remote, 2 error, 3 received
 
 
@@ -103,15 +105,10 @@ class CapturedBus(can.BusABC):
         return msg, True
 
     def _record(self, msg: can.Message, stamp: float, received: int) -> None:
-        n = min(len(msg.data), 8)               # CAN FD: the first 8 bytes (the controller sends none)
-        with self._lock:
-            record = self._frames.write_one()
-            record["time"] = stamp
-            record["id"] = msg.arbitration_id
-            record["flags"] = received | msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
-            record["dlc"] = n                   # the data's length: a reused message may carry a stale dlc
-            record["data"][:n] = np.frombuffer(msg.data, np.uint8, n)
-            self._frames.publish_one()
+        data = bytes(msg.data[:8])              # CAN FD: the first 8 bytes (the controller sends none)
+        flags = received | msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
+        with self._lock:                        # dlc: the data's length (a reused message may carry a stale one)
+            self._frames.pack_one(_FRAME_RECORD, stamp, msg.arbitration_id, flags, len(data), data)
 
     def shutdown(self) -> None:
         super().shutdown()              # stops the periodic tasks (the heartbeat) first

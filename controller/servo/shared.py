@@ -23,6 +23,7 @@ aligned 8-byte word, read and written whole.
 
 from __future__ import annotations
 
+import struct
 import time
 from multiprocessing import shared_memory
 
@@ -110,6 +111,14 @@ class Ring(_Block):
 
     def publish_one(self) -> None:
         self._counters["head"] = self.head + 1
+
+    def pack_one(self, packer: struct.Struct, *values) -> None:
+        """One record packed by `packer` (the dtype's layout, byte for byte) into the head's
+        slot, then published: a record per call with no numpy call on the record's fields."""
+        head = self.head
+        self._counters["reserved"] = head + 1
+        packer.pack_into(self.memory.buf, _COUNTERS.itemsize + (head % self.capacity) * self.dtype.itemsize, *values)
+        self._counters["head"] = head + 1
 
     # -- readers -------------------------------------------------------------------------
     def read(self, position: int, out: np.ndarray) -> tuple[int, int]:
