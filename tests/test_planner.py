@@ -239,3 +239,26 @@ def test_path_optimum_is_the_per_point_optimum_along_a_path(job_files, objective
         c_full = redundancy.admissible_cost(job.machine, xy[reachable], full[reachable], chosen)[0]
         c_tracked = redundancy.admissible_cost(job.machine, xy[reachable], tracked[reachable], chosen)[0]
         assert np.all(c_tracked <= c_full * (1 + 1e-9)), (name, np.max(c_tracked / c_full))
+
+
+def test_path_optimum_catches_a_jump_to_another_basin_wherever_it_falls_between_anchors(job_files):
+    """Where the global optimum jumps to another basin (0.19 m away) between two path points while the
+    old basin lives on as a worse local minimum, the tracked optimum is the global one on both sides
+    of the jump, whichever of a gap's points the jump falls after."""
+    job = load_job(job_files(PAPER_JOB_TEXT, machine_text(**{"table:    {origin":
+                                                             "table:    {origin: [0.0, 0.0], direction_deg: 0.0}"})))
+    machine, every = job.machine, redundancy.ANCHOR_EVERY
+    angle = np.linspace(0, 6.3, 48000)[4000:4100]        # 79 um apart: Newton converges in the old basin too
+    xy = 0.6 * np.column_stack([np.cos(angle), np.sin(angle)]) + [0.1, 0.4]
+    full = redundancy.per_point_optimum(machine, xy)
+    jump = int(np.nanargmax(np.abs(np.diff(full))))           # between points jump and jump + 1
+    assert abs(full[jump + 1] - full[jump]) > 0.15
+    # after the jump the old basin is still there, an interior local minimum and worse: the trap
+    near = full[jump] + np.linspace(-0.05, 0.05, 2001)
+    old, _ = redundancy.admissible_cost(machine, np.broadcast_to(xy[jump + 1], (len(near), 2)), near)
+    assert 0 < np.argmin(old) < len(near) - 1
+    assert old.min() > redundancy.admissible_cost(machine, xy[jump + 1:jump + 2], full[jump + 1:jump + 2])[0][0] + 1e-3
+    for offset in range(every):                                # the jump after point `offset` of the first gap
+        piece = slice(jump - offset, jump - offset + 2 * every + 1)
+        tracked = redundancy.path_optimum(machine, xy[piece])
+        np.testing.assert_allclose(tracked, full[piece], rtol=0, atol=1e-6, err_msg=f"jump after point {offset}")

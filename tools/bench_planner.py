@@ -6,6 +6,7 @@ is the baseline in the same run: it does no search at all, only inverse kinemati
 last rows time the per-point optimum itself on the same points both ways: the full
 global search at every point (`per_point_optimum`, what `optimal` did before) and
 tracked along the path (`path_optimum`, what it does now).
+The two are timed in turns, best of R each, wall and CPU time.
 Usage: tools/bench_planner.py [--points N] [--repeat R]
 """
 
@@ -39,16 +40,24 @@ def main(argv: list[str] | None = None) -> int:
             best = min(best, time.perf_counter() - start)
         print(f"{strategy:<11} {best:9.4f} {len(plan.t) / best:12.0f}")
     xy = plan_job(job, "fixed", step=step).xy
-    for name, search in (("full search", redundancy.per_point_optimum), ("tracked", redundancy.path_optimum)):
-        best = min(_timed(lambda: search(job.machine, xy)) for _ in range(args.repeat))
-        print(f"{name:<11} {best:9.4f} {len(xy) / best:12.0f}   (the per-point optimum alone)")
+    wall, cpu = {}, {}
+    for _ in range(args.repeat):                  # interleaved: a busy spell slows both alike
+        for name, search in (("full search", redundancy.per_point_optimum), ("tracked", redundancy.path_optimum)):
+            w, c = _timed(lambda: search(job.machine, xy))
+            wall[name], cpu[name] = min(wall.get(name, w), w), min(cpu.get(name, c), c)
+    for name in wall:
+        print(f"{name:<11} {wall[name]:9.4f} {len(xy) / wall[name]:12.0f}   (the per-point optimum alone; "
+              f"CPU {cpu[name]:.4f} s)")
+    print(f"tracked against the full search: {wall['full search'] / wall['tracked']:.1f}x faster in wall time, "
+          f"{cpu['full search'] / cpu['tracked']:.1f}x in CPU time")
     return 0
 
 
-def _timed(work) -> float:
-    start = time.perf_counter()
+def _timed(work) -> tuple[float, float]:
+    """(wall s, CPU s of this process) of work()."""
+    start, start_cpu = time.perf_counter(), time.process_time()
     work()
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - start_cpu
 
 
 if __name__ == "__main__":

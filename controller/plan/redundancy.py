@@ -78,24 +78,27 @@ def per_point_optimum(machine: Machine, xy: np.ndarray, objective: Objective = K
     return best_x
 
 
-ANCHOR_EVERY = 16           # `path_optimum`'s full search: every 16th point of a path
+ANCHOR_EVERY = 32           # `path_optimum`'s full search: every 32nd point of a path
 
 
 def path_optimum(machine: Machine, xy: np.ndarray, objective: Objective = KAPPA, anchor_every: int = ANCHOR_EVERY,
-                 chunk: int = 4096) -> np.ndarray:
+                 chunk: int = 16384) -> np.ndarray:
     """`per_point_optimum` along a path, whose consecutive points are close: the same optima, far faster.
 
-    Every `anchor_every`-th point (and the last) gets the full global search. Between two
-    anchors the optimum moves little, so each point in between is refined by Newton's
-    method from the anchors' optima interpolated; where it converges to an interior
-    minimum that is, at that point, no worse than either anchor's own optimum, that is
-    the point's optimum (the basin of the global optimum at both ends). Wherever it does
-    not converge, ends worse, or the minimum sits on an edge of the admissible set (a soft
-    limit, a singularity margin), the points of that gap get the full search too. What stays assumed: no better basin appears and vanishes again
-    between two anchors (16 points: 16 ms of path at the 1 ms cycle). Memory is bounded
-    by `chunk` points at a time, whatever the path's length. A point's result depends only
-    on the anchors on either side: a run over a piece of a path that starts on an anchor
-    and ends on one gives the whole run's results there, bit for bit.
+    Every `anchor_every`-th point (and the last) gets the full global search, all of a
+    chunk's anchors in one call (the search's cost is mostly per call, not per point).
+    Between two anchors the optimum moves little, so each point in between is refined by
+    Newton's method from the anchors' optima interpolated; where it converges to an
+    interior minimum that is, at that point, no worse than either anchor's own optimum,
+    that is the point's optimum (the basin of the global optimum at both ends). Wherever
+    it does not converge, ends worse, or the minimum sits on an edge of the admissible set
+    (a soft limit, a singularity margin), that point gets the full search too: a jump of
+    the optimum to another basin between two anchors is one (a test, at every place in a
+    gap). What stays assumed: no better basin appears and vanishes again between two
+    anchors (32 points: 32 ms of path at the 1 ms cycle). Memory is bounded by `chunk`
+    points at a time, whatever the path's length. A point's result depends only on the
+    anchors on either side: a run over a piece of a path that starts on an anchor and
+    ends on one gives the whole run's results there, bit for bit.
     """
     count = len(xy)
     result = np.full(count, np.nan)
@@ -116,47 +119,61 @@ def _path_chunk(machine: Machine, xy: np.ndarray, objective: Objective, every: i
     gap = np.searchsorted(anchors, inner) - 1                 # the anchors on either side: gap, gap + 1
     points = xy[inner]
 
-    def f(x):
-        return admissible_cost(machine, points, x, objective)[0]
+    def f(which: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The cost of table positions x at points[which], x holding one or more runs of len(which)."""
+        return admissible_cost(machine, np.tile(points[which], (len(x) // len(which), 1)), x, objective)[0]
 
     x_left, x_right = best[anchors[gap]], best[anchors[gap + 1]]
     share = (inner - anchors[gap]) / (anchors[gap + 1] - anchors[gap])
     found, cost, ok = _newton(f, x_left + share * (x_right - x_left))
     # no worse than either anchor's own optimum, taken at this point: the same basin as both
-    ok &= (cost <= f(x_left) * (1 + 1e-12)) & (cost <= f(x_right) * (1 + 1e-12))
-    redo = np.isin(gap, np.unique(gap[~ok]))
-    best[inner[~redo]] = found[~redo]
-    if redo.any():
-        best[inner[redo]] = per_point_optimum(machine, xy[inner[redo]], objective)
+    left, right = np.split(f(np.arange(len(inner)), np.concatenate([x_left, x_right])), 2)
+    ok &= (cost <= left * (1 + 1e-12)) & (cost <= right * (1 + 1e-12))
+    best[inner[ok]] = found[ok]
+    if not ok.all():
+        best[inner[~ok]] = per_point_optimum(machine, points[~ok], objective)
     return best
 
 
 NEWTON_STEP = 1e-5          # m: the finite-difference step of the Newton refinement
-NEWTON_ITERATIONS = 3
+NEWTON_ITERATIONS = 4       # at most: from the anchors' interpolation two steps usually converge
 
 
 def _newton(f, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Newton's method on the cost of each point from x, by central differences; (x, cost, converged).
 
-    Converged: every step finite, the curvature positive (a minimum, not an edge: the
-    cost finite on both sides), the last step below 1e-9 m, and the cost no higher than
-    where it started.
+    `f(which, x)` is the cost at points `which` of one or more runs of table positions. A
+    point is converged once a step is below 1e-9 m, every step before it finite and the
+    curvature positive (a minimum, not an edge: the cost finite on both sides), and its
+    cost no higher than where it started; only the points still moving are evaluated
+    again, the three positions of a step in one call. The cost returned is the one before
+    that last step (of under 1e-9 m): at most the cost where the step lands plus a term
+    of second order in the step, negligible against the 1e-12 the callers compare to.
     """
     h = NEWTON_STEP
     x = x.copy()
-    start_cost = f(x)
-    ok = np.isfinite(x) & np.isfinite(start_cost)
-    step = np.full(len(x), np.inf)
-    for _ in range(NEWTON_ITERATIONS):
-        centre, plus, minus = f(x), f(x + h), f(x - h)
+    cost = np.full(len(x), np.inf)
+    start = np.full(len(x), np.inf)
+    converged = np.zeros(len(x), dtype=bool)
+    active = np.flatnonzero(np.isfinite(x))
+    for iteration in range(NEWTON_ITERATIONS):
+        if len(active) == 0:
+            break
+        here = x[active]
+        centre, plus, minus = np.split(f(active, np.concatenate([here, here + h, here - h])), 3)
+        if iteration == 0:
+            start[active] = centre
         with np.errstate(invalid="ignore", divide="ignore"):        # inf beside an edge: not converged
             curvature = plus - 2 * centre + minus
             step = np.where(curvature > 0, -h * (plus - minus) / (2 * curvature), np.inf)
-        ok &= np.isfinite(step) & np.isfinite(plus) & np.isfinite(minus) & (np.abs(step) < 1e-2)
-        x = np.where(ok, x + step, x)
-    final = f(x)
-    ok &= (np.abs(step) < 1e-9) & np.isfinite(final) & (final <= start_cost)
-    return x, final, ok
+        moving = (np.isfinite(step) & np.isfinite(centre) & np.isfinite(plus) & np.isfinite(minus)
+                  & (np.abs(step) < 1e-2))
+        x[active[moving]] += step[moving]
+        done = moving & (np.abs(step) < 1e-9) & (centre <= start[active])
+        converged[active[done]] = True
+        cost[active[done]] = centre[done]
+        active = active[moving & ~done]
+    return x, cost, converged
 
 
 def _golden(f, low: np.ndarray, high: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
