@@ -227,14 +227,16 @@ JOB_CASES = [
     ("a 5000-digit number", POCKET + "  - line: {to: [0.2, 0.5], feed: " + "1" * 5000 + "}\n", None, "",
      r"not valid YAML: an integer of more digits than Python reads"),
     ("a feed of a nanometre a second", POCKET + "  - line: {to: [0.2, 0.5], feed: 1.0e-9}\n", "[0.2, 0.5]",
-     "path[1].line", r"the path takes at least 1e\+08 s up to here: more than MAX_JOB_DURATION, 3600 s"),
+     "path[1].line", r"the path takes at least 1e\+08 s up to here: more than MAX_JOB_DURATION, 28800 s"),
     ("a line of 1e8 m", HEAD + "start: [0.0, 0.4]\npath:\n  - line: {to: [1.0e+8, 0.4], feed: 1000.0}\n",
      "line:", "path[0].line", r"the path takes at least 100000 s up to here: more than MAX_JOB_DURATION"),
     ("a line of 1e8 m at a feed it never reaches", HEAD + "start: [0.0, 0.4]\npath:\n"
                                                           "  - line: {to: [1.0e+8, 0.4], feed: 1.0e+11}\n",
-     "line:", "path[0].line", r"the path takes at least 14142.1 s up to here: more than MAX_JOB_DURATION"),
+     "line:", "path[0].line", r"the path takes at least 14142.1 s up to here: 1.41e\+07 cycles of 1 ms, more than "
+                              r"MAX_CYCLES, 2,000,000, that plan, setpoints and compare hold whole; check and run take "
+                              r"it in chunks \(up to 30,000,000\)"),
     ("a duration of 1e9 s", HEAD + "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 1.0e+9}\n",
-     "circle", "path[0].circle.duration", r"must be <= 3600 s, got 1e\+09"),
+     "circle", "path[0].circle.duration", r"must be <= 28800 s, got 1e\+09"),
     ("more cycles than MAX_CYCLES", POCKET + "  - line: {to: [0.2, 0.6], feed: 0.0001}\n", "[0.2, 0.6]",
      "path[1].line", r"the path takes at least 2004 s up to here: 2e\+06 cycles of 1 ms, more than MAX_CYCLES, "
                      r"2,000,000"),

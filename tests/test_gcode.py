@@ -224,7 +224,7 @@ def test_read_gcode_reports_lines_from_first_line():
 PROGRAM_CASES = [
     ("another plane", PREAMBLE + "G18\n", "G18", r"unsupported word G18 \(only the XY plane, G17: this machine moves in XY\)$"),
     ("other plane's arc", PREAMBLE + "G19 G2 Y10 Z5 J5 F600\n", "G19", r"unsupported word G19 \(only the XY plane"),
-    ("dwell without P", PREAMBLE + "G4\n", "G4", r"G4 needs its dwell P in seconds, 0..3600$"),
+    ("dwell without P", PREAMBLE + "G4\n", "G4", r"G4 needs its dwell P in seconds, 0..28800$"),
     ("negative dwell", PREAMBLE + "G4 P-1\n", "G4", r"G4 needs its dwell P in seconds"),
     ("cutter compensation", PREAMBLE + "G41 D1\n", "G41", r"unsupported word G41 \(cutter radius compensation is "
                                                           r"not done here: give CAM's compensated toolpath \(G40\)\)$"),

@@ -230,11 +230,43 @@ def test_the_time_law_refuses_a_path_past_the_longest_job(monkeypatch, capsys):
     one_error_line(capsys, ["plan", PAPER_JOB], pattern=r"paper-circle.yaml: the path takes 10 s at its feeds")
 
 
+def _circles(hours: float) -> str:
+    """The paper's circle, 10 s a turn, for `hours` (entries of 100 turns at most)."""
+    turns, lines = hours * 360.0, []
+    while turns > 1e-9:
+        n = min(turns, 100.0)
+        lines.append(f"  - circle: {{centre: [0.1, 0.55], diameter: 0.8, turns: {n:g}, duration: {10 * n:g}}}\n")
+        turns -= n
+    return "machine: machine.yaml\nstrategy: fixed\npath:\n" + "".join(lines)
+
+
+def test_an_hour_long_job_is_for_check_and_run_and_the_whole_job_commands_say_so(job_files, capsys):
+    """check and run take a job of hours in chunks; plan, setpoints and compare, which hold a whole
+    job, refuse it at the segment where it passes MAX_CYCLES and name the commands to use."""
+    path = job_files(_circles(1.0))
+    job = load_job(path)                              # what check and run read
+    assert len(job.path.segments) == 4 and job.path.length > 900
+    for command in ("plan", "setpoints", "compare"):
+        extra = ["--out", str(path.parent / "out")] if command == "compare" else []
+        one_error_line(capsys, [command, str(path), *extra],
+                       pattern=r"job.yaml:\d+: path\[2\]\.circle: the path takes at least 29\d\d\.\d+ s up to here: "
+                               r"3e\+06 cycles of 1 ms, more than MAX_CYCLES, 2,000,000, that plan, setpoints and "
+                               r"compare hold whole; check and run take it in chunks \(up to 30,000,000\)")
+
+
+def test_a_job_longer_than_a_shift_is_refused_by_check_and_run_too(job_files, capsys):
+    path = job_files(_circles(8.05))
+    for command in ("check", "run"):
+        one_error_line(capsys, [command, str(path)],
+                       pattern=r"job.yaml:\d+: path\[28\]\.circle: the path takes at least 289\d\d\.\d s up to "
+                               r"here: more than MAX_JOB_DURATION, 28800 s")
+
+
 # -- the inputs that used to hang or eat memory, each in a process of its own ---------------
 
 MEMORY_LIMIT = 2 * 2**30        # bytes of address space: a few hundred MB is what a refusal needs
 HANGS = {
-    "a line of 1e8 m": "start: [0.0, 0.4]\npath:\n  - line: {to: [1.0e+8, 0.4], feed: 1.0e+11}\n",
+    "a line of 1e10 m": "start: [0.0, 0.4]\npath:\n  - line: {to: [1.0e+10, 0.4], feed: 1.0e+11}\n",
     "a feed of 1e-9 m/s": "start: [0.0, 0.4]\npath:\n  - line: {to: [0.2, 0.4], feed: 1.0e-9}\n",
     "a duration of 1e9 s": "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 1.0e+9}\n",
     "a 400-digit number": "start: [0.0, 0.4]\npath:\n  - line: {to: [0.2, 0.4], feed: " + "1" * 400 + "}\n",

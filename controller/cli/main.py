@@ -52,12 +52,13 @@ class Terminated(Exception):
     """SIGTERM outside the servo loop (which turns it into a controlled stop itself)."""
 
 
-def _job(args):
-    return load_job(job_path(args.job))
+def _job(args, whole: bool = False):
+    """The job; `whole` for a command that holds all of it (see `load_job`)."""
+    return load_job(job_path(args.job), whole=whole)
 
 
 def cmd_plan(args) -> int:
-    job = _job(args)
+    job = _job(args, whole=True)
     plan = plan_job(job, args.strategy)
     if args.out:
         write_csv(plan, args.out)
@@ -79,7 +80,7 @@ def cmd_plan(args) -> int:
 def cmd_compare(args) -> int:
     from orthoglide.report.compare import compare_strategies, write_figures, write_summary
 
-    job = _job(args)
+    job = _job(args, whole=True)
     if args.objective:
         from dataclasses import replace
 
@@ -154,7 +155,7 @@ def print_stream_report(job, stream, report) -> None:
 def cmd_setpoints(args) -> int:
     from orthoglide.stream.setpoints import write_csv as write_setpoints
 
-    job = _job(args)
+    job = _job(args, whole=True)
     stream, report = _setpoints(args, job)
     print(f"{args.job}: setpoint stream valid")
     print_stream_report(job, stream, report)

@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path as FilePath
 
-from orthoglide.config.limits import MAX_CYCLES, MAX_JOB_DURATION
+from orthoglide.config.limits import MAX_CYCLES, MAX_JOB_DURATION, MAX_STREAM_CYCLES
 from orthoglide.config.yamlfile import ConfigError, Section, load_section
 from orthoglide.config.machine import Machine, load_machine
 from orthoglide.model.path import Arc, Line, Path, Placement, Segment, ToolEvent
@@ -127,8 +127,8 @@ def _circle(section: Section, start: tuple[float, float] | None, limits: PathLim
 _SEGMENT_READERS = {"line": _line, "arc": _arc, "circle": _circle}
 
 
-def _segments(root: Section, limits: PathLimits, cycle_time: float, scale: float,
-              engage_z: float = 0.0) -> tuple[tuple[Segment, ...], tuple[ToolEvent, ...]]:
+def _segments(root: Section, limits: PathLimits, cycle_time: float, scale: float, engage_z: float = 0.0,
+              whole: bool = False) -> tuple[tuple[Segment, ...], tuple[ToolEvent, ...]]:
     """The path as written, in the part's coordinates, and its tool events (G-code only);
     a `duration` holds for the placed (scaled) segment."""
     start = root.vector("start", 2, None)
@@ -138,7 +138,7 @@ def _segments(root: Section, limits: PathLimits, cycle_time: float, scale: float
         from orthoglide.config.gcode import read_gcode_section
         program = read_gcode_section(root.section("gcode"), start, limits, engage_z)
         _check_duration(program.segments, limits, cycle_time, scale,
-                        lambda i, message: root.error("gcode", f"move {i + 1}: {message}"))
+                        lambda i, message: root.error("gcode", f"move {i + 1}: {message}"), whole)
         return program.segments, program.events
     segments: list[Segment] = []
     where: list[tuple[int | None, str]] = []
@@ -159,14 +159,16 @@ def _segments(root: Section, limits: PathLimits, cycle_time: float, scale: float
             raise root.error("start", f"is needed: path[{index}] is a {kind}, which starts where the path is")
         segments.append(_SEGMENT_READERS[kind](body, here, limits, scale))
         where.append((line, f"path[{index}].{kind}"))
-    _check_duration(tuple(segments), limits, cycle_time, scale, lambda i, message: ConfigError(root.file, *where[i], message))
+    _check_duration(tuple(segments), limits, cycle_time, scale,
+                    lambda i, message: ConfigError(root.file, *where[i], message), whole)
     return tuple(segments), ()
 
 
 def _check_duration(segments: tuple[Segment, ...], limits: PathLimits, cycle_time: float, scale: float,
-                    error_at) -> None:
-    """Refuse a path past the limits on input (`MAX_JOB_DURATION`, `MAX_CYCLES`), at the
-    segment that crosses them, before any planning asks for that many samples.
+                    error_at, whole: bool = False) -> None:
+    """Refuse a path past the limits on input (`MAX_JOB_DURATION`, and `MAX_STREAM_CYCLES`,
+    or `MAX_CYCLES` for a command that holds the `whole` job), at the segment that crosses
+    them, before any planning asks for that many samples.
 
     The path up to a segment takes at least as long as each of: sum(length / feed) (no
     segment is faster than its feed), 2 sqrt(length / a) (bang-bang acceleration from
@@ -179,9 +181,13 @@ def _check_duration(segments: tuple[Segment, ...], limits: PathLimits, cycle_tim
         least = max(time_at_feeds, 2.0 * math.sqrt(length / limits.max_acceleration),
                     (32.0 * length / limits.max_jerk) ** (1.0 / 3.0))
         cycles = least / cycle_time
-        if least > MAX_JOB_DURATION or cycles > MAX_CYCLES:
+        most = MAX_CYCLES if whole else MAX_STREAM_CYCLES
+        if least > MAX_JOB_DURATION or cycles > most:
             what = (f"more than MAX_JOB_DURATION, {MAX_JOB_DURATION:g} s" if least > MAX_JOB_DURATION
-                    else f"{cycles:.3g} cycles of {cycle_time * 1e3:g} ms, more than MAX_CYCLES, {MAX_CYCLES:,}")
+                    else f"{cycles:.3g} cycles of {cycle_time * 1e3:g} ms, more than " +
+                    (f"MAX_CYCLES, {MAX_CYCLES:,}, that plan, setpoints and compare hold whole; check and run "
+                     f"take it in chunks (up to {MAX_STREAM_CYCLES:,})" if whole else
+                     f"MAX_STREAM_CYCLES, {MAX_STREAM_CYCLES:,}"))
             raise error_at(index, f"the path takes at least {least:.6g} s up to here: {what} "
                                   "(see the README's limits on input)")
 
@@ -209,8 +215,12 @@ def _objective(root: Section) -> Objective:
     return Objective(name, **weights)
 
 
-def load_job(path: str | FilePath) -> Job:
-    """Read a job file and the machine file it names; raises `ConfigError` on any mistake."""
+def load_job(path: str | FilePath, *, whole: bool = False) -> Job:
+    """Read a job file and the machine file it names; raises `ConfigError` on any mistake.
+
+    `whole`: for a command that holds the whole job (`plan`, `setpoints`, `compare`), which
+    refuses a path of more than `MAX_CYCLES`; `check` and `run` work in chunks.
+    """
     root = load_section(path)
     machine_key = root.string("machine")
     machine_file = FilePath(os.path.normpath(FilePath(path).parent / machine_key))
@@ -230,6 +240,7 @@ def load_job(path: str | FilePath) -> Job:
     limits = PathLimits(machine.motion.max_path_acceleration, machine.motion.max_path_jerk)
     objective = _objective(root)
     placement = _placement(root)
-    segments, events = _segments(root, limits, machine.motion.cycle_time, placement.scale, machine.motion.engage_z)
+    segments, events = _segments(root, limits, machine.motion.cycle_time, placement.scale, machine.motion.engage_z,
+                                 whole)
     root.done()
     return Job(str(path), machine, strategy, placement.path(Path(segments, events)), initial, objective, placement)

@@ -11,13 +11,20 @@ from __future__ import annotations
 #: bytes: the largest job, machine or G-code file read (a CAM program of ~100,000 lines)
 MAX_FILE_BYTES = 8 * 1024 * 1024
 
-#: s: the longest path, at the job's feeds, before any slow-down by the setpoint stage
-MAX_JOB_DURATION = 3600.0
+#: s: the longest path, at the job's feeds, before any slow-down by the setpoint stage:
+#: a shift. `check` and `run` hold a chunk of the job at a time, whatever its length
+MAX_JOB_DURATION = 8 * 3600.0
 
-#: the most cycles of path (its duration / the cycle time) a job may take: 33 min at
-#: 1 ms. Every stage holds a few values per cycle (about 360 bytes in all), so this
-#: bounds the memory a job needs (0.7 GB)
+#: the most cycles of path (its duration / the cycle time) of a command that holds the
+#: whole job (`plan`, `setpoints`, `compare`; the clock bench's samples): 33 min at 1 ms.
+#: Every stage holds a few values per cycle (about 360 bytes in all), so this bounds the
+#: memory they need (0.7 GB); longer jobs are for `check` and `run`
 MAX_CYCLES = 2_000_000
+
+#: the most cycles of path of a job for `check` and `run`, slowed down included: 8 h
+#: 20 min at 1 ms. They hold a chunk of the stream at a time and rings sized by seconds,
+#: so nothing they hold grows with this; it bounds the job's cycle count itself
+MAX_STREAM_CYCLES = 30_000_000
 
 #: s: the shortest cycle time; SYNC and three RPDOs alone are over 250 bits, 0.25 ms at
 #: 1 Mbit/s, so nothing shorter could carry three drives (the bus load check says more)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from orthoglide.config.job import Job
-from orthoglide.config.limits import MAX_CYCLES
+from orthoglide.config.limits import MAX_CYCLES, MAX_STREAM_CYCLES
 from orthoglide.config.machine import Machine
 from orthoglide.drivers.busload import BusLoadError, check_load, csp_frames, load
 from orthoglide.drivers.drive import csp_configuration
@@ -81,15 +81,18 @@ class PreflightReport:
         self.facts.append((label, value))
 
 
-def slower(scale: float, needed: float, planned_duration: float, machine: Machine) -> float:
-    """The next time scale to try when the plan's rates need `needed` times slower; refuses past the bounds."""
+def slower(scale: float, needed: float, planned_duration: float, machine: Machine,
+           most: tuple[str, int] = ("MAX_STREAM_CYCLES", MAX_STREAM_CYCLES)) -> float:
+    """The next time scale to try when the plan's rates need `needed` times slower; refuses past the
+    bounds, a stream of more than `most` cycles (named) among them."""
     scale *= needed * 1.02
     if scale > sp.MAX_TIME_SCALE:
         raise sp.SetpointError(f"the job needs to run more than {sp.MAX_TIME_SCALE:g} times slower than "
                                f"planned to fit the joints' limits; lower the feed or the path's duration")
-    if planned_duration * scale / machine.motion.cycle_time > MAX_CYCLES:
+    name, cycles = most
+    if planned_duration * scale / machine.motion.cycle_time > cycles:
         raise sp.SetpointError(f"slowed {scale:.3g} times to fit the joints' limits, the job would take "
-                               f"more than MAX_CYCLES ({MAX_CYCLES}) cycles; lower the feed or split the job")
+                               f"more than {name} ({cycles}) cycles; lower the feed or split the job")
     log.info("slowing the job down: time scale %.4f", scale)
     return scale
 
@@ -107,7 +110,7 @@ def slowed_stream(job: Job, start_pose: np.ndarray | None, plan: Plan) -> sp.Set
     scale, needed = 1.0, sp.needed_time_scale(plan, machine)
     while True:
         if needed > 1.0 + 1e-12:
-            scale = slower(scale, needed, planned_duration, job.machine)
+            scale = slower(scale, needed, planned_duration, job.machine, ("MAX_CYCLES", MAX_CYCLES))
             plan = plan_job(job, plan.strategy, time_scale=scale)
         try:
             return sp.generate(plan, machine, start_pose, time_scale=scale, planned_duration=planned_duration)
