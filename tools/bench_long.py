@@ -8,7 +8,7 @@ nor blend away). Each case runs `orthoglide check` in a subprocess of its own an
 peak resident set (ru_maxrss of the child); the 10 s job is the baseline in the same run.
 The goals (issue 13): under 300 MB at every length, the 1 h job checked in under 20 s, the
 200,000 lines in under 30 s. Prints what it measures, also where it falls short, and a
-case the limits on input refuse as refused. Asserts nothing.
+case the limits on input refuse (past 8 h) as refused. Asserts nothing.
 Usage: tools/bench_long.py [--lengths 10s,10min,1h,8h] [--strategies optimal,global] [--gcode-lines N]
 """
 
