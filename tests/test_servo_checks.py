@@ -114,8 +114,10 @@ def test_missing_feedback_of_one_drive_stops_the_loop_after_the_timeout(rig):
         sims.inject(1, 'silent')
     result, records = run_loop(group, counts, silence, timeout=50)
     assert result.outcome is Outcome.FAULT
-    assert result.reason.startswith("drive 1: no feedback for"), result.reason
-    assert 300 + 50 <= result.stop_cycle < 300 + 80
+    # the fault comes in the first cycle past the timeout after drive 1's last TPDO, which
+    # answered a SYNC around the silencing (the drive's thread may be a few SYNCs behind)
+    assert result.reason == "drive 1: no feedback for 51 cycles", result.reason
+    assert 300 - 5 <= result.stop_cycle - 51 < 300 + 30
 
 
 def test_a_run_that_would_outlast_its_records_stops_as_a_fault_before_overflowing_them(rig):
