@@ -118,3 +118,20 @@ def test_a_circle_of_chords_keeps_its_feed_within_five_percent(chords):
     ideal = sum(seg.length for seg in polyline(points).segments) / 0.05
     assert law.duration <= ideal * 1.05
     assert blended.deviation <= 2e-5 * (1 + 1e-9)
+
+
+def test_a_fine_polygon_with_rounded_coordinates_plans_at_its_feed():
+    """1 mm chords of a 0.4 m circle written to 0.1 um, as G-code gives them: their lengths
+    differ by nanometres, so blending leaves lines of tens of nanometres between blends,
+    on which Ruckig finds no move; the time law crosses them at constant speed."""
+    angles = np.arange(41) * 1e-3 / 0.4
+    points = np.round(np.column_stack([0.1 + 0.4 * np.cos(angles), 0.55 + 0.4 * np.sin(angles)]), 7)
+    blended = blend_path(polyline(points, feed=0.25), Blend(2e-5, 2e-5))
+    short = [seg.length for seg in blended.path.segments if isinstance(seg, Line) and seg.length < 1e-6]
+    assert short                                         # the case this test is about
+    law = build_time_law(blended.path, LIMITS, stops=blended.stops)
+    dt = 1e-5
+    s, v, _ = law.sample(np.arange(0.0, law.duration + dt, dt))
+    assert np.all(np.diff(s) >= -1e-12) and s[-1] == pytest.approx(blended.path.length, abs=1e-12)
+    assert np.abs(np.diff(s, 2)).max() / dt ** 2 <= LIMITS.max_acceleration * (1 + 1e-5)
+    assert v.max() <= 0.25 * (1 + 1e-9)

@@ -154,10 +154,16 @@ def build_time_law(path: Path, limits: PathLimits, *, stops=None, feeds=None,
     return TimeLaw(np.array(phase_start), np.array(phase_state), starts, arrivals, now)
 
 
+FLAT_SPEED = 1e-6      # m/s: a segment whose ends' speeds differ less is crossed at constant speed if need be
+
+
 def _segment_phases(path: Path, i: int, speed: np.ndarray, cap: float, limits: PathLimits, now: float,
                     phase_start: list, phase_state: list) -> float:
-    """Append segment i's phases (from time `now`); the time it ends. Lowers speed[i + 1]
-    where Ruckig finds no monotonic move (a numerical edge the passes leave)."""
+    """Append segment i's phases (from time `now`); the time it ends. Where Ruckig finds no
+    monotonic move (a numerical edge the passes leave), lowers speed[i + 1]; or, on a
+    segment so short that the passes let its speed change by under `FLAT_SPEED` (the
+    nanometre lines left between two blends of a fine polygon), crosses it at speed[i]
+    and starts the next segment at that speed."""
     start, end = path.breaks[i], path.breaks[i + 1]
     if speed[i] == cap and speed[i + 1] == cap:
         phase_start.append(now)
@@ -170,6 +176,11 @@ def _segment_phases(path: Path, i: int, speed: np.ndarray, cap: float, limits: P
             move = None
         if move is not None and monotonic(move):
             break
+        if speed[i] > 0.0 and abs(speed[i + 1] - speed[i]) < FLAT_SPEED:
+            speed[i + 1] = speed[i]
+            phase_start.append(now)
+            phase_state.append((start, speed[i], 0.0, 0.0))
+            return now + (end - start) / speed[i]
         if speed[i + 1] == 0.0:
             raise TimeLawError(f"segment {i + 1}: no jerk-limited move along it ends at rest")
         speed[i + 1] = 0.0 if speed[i + 1] < 1e-9 else 0.99 * speed[i + 1]
