@@ -13,6 +13,18 @@ MACHINE_FILE = CONFIG / "machine.yaml"
 PAPER_JOB = CONFIG / "jobs" / "paper-circle.yaml"
 
 
+# machine_text replacements: the default machine with a homing method per drive, as sim-drives
+# homes (its home switch at 0 counts of power-on, an index pulse every 1e6 counts)
+HOMING = {
+    "table:    {node_id": "table:    {node_id: 1, counts_per_meter: 100000000, following_error: 0.002, "
+                          "homing: {method: 37, position: 0.25, speeds: [0.5, 0.05], acceleration: 5.0}}",
+    "slider_a: {node_id": "slider_a: {node_id: 2, counts_per_meter: 100000000, following_error: 0.002, "
+                          "homing: {method: 21, position: 0.001, speeds: [0.5, 0.05], acceleration: 5.0}}",
+    "slider_b: {node_id": "slider_b: {node_id: 3, counts_per_meter: 100000000, following_error: 0.002, "
+                          "homing: {method: 34, position: 0.8, speeds: [0.5, 0.05], acceleration: 5.0}}",
+}
+
+
 def machine_text(**replacements: str) -> str:
     """The default machine file with whole lines replaced: {old line start: new line}."""
     lines = MACHINE_FILE.read_text().splitlines()

@@ -23,19 +23,11 @@ from orthoglide.run import machine_ops as op
 from orthoglide.run.run import RunRefused, home_counts_of, run_job
 from orthoglide.stream.validate import decode, encode
 
-from conftest import machine_text
+from conftest import HOMING, machine_text
 
 NODES = (1, 2, 3)
 PITCH = 1_000_000                 # counts between index pulses
 SWITCH_A = 70_000_000             # slider_a's home switch edge, counts of power-on (0.70 m)
-HOMING = {
-    "table:    {node_id": "table:    {node_id: 1, counts_per_meter: 100000000, following_error: 0.002, "
-                          "homing: {method: 37, position: 0.25, speeds: [0.5, 0.05], acceleration: 5.0}}",
-    "slider_a: {node_id": "slider_a: {node_id: 2, counts_per_meter: 100000000, following_error: 0.002, "
-                          "homing: {method: 21, position: 0.001, speeds: [0.5, 0.05], acceleration: 5.0}}",
-    "slider_b: {node_id": "slider_b: {node_id: 3, counts_per_meter: 100000000, following_error: 0.002, "
-                          "homing: {method: 34, position: 0.8, speeds: [0.5, 0.05], acceleration: 5.0}}",
-}
 ORDER = ["slider_b", "slider_a", "table"]
 SHORT_JOB = """machine: machine.yaml
 strategy: optimal

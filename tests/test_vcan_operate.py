@@ -21,22 +21,13 @@ from orthoglide.drivers.scaling import to_counts
 from orthoglide.run.run import home_counts_of
 from orthoglide.stream.validate import encode
 
-from conftest import machine_text
 from bench import Bench, kill_controller, orthoglide, start_controller, wait_for_motion
+from conftest import HOMING, machine_text
 from test_vcan import CHANNEL, JOB, VCAN_MACHINE
 
 pytestmark = pytest.mark.vcan
 
 BUS = ["--bus", "socketcan", "--channel", CHANNEL]
-# sim-drives' home switch is at 0 counts of power-on, an index pulse every 1e6 counts
-HOMING = {
-    "table:    {node_id": "table:    {node_id: 1, counts_per_meter: 100000000, following_error: 0.002, "
-                          "homing: {method: 37, position: 0.25, speeds: [0.5, 0.05], acceleration: 5.0}}",
-    "slider_a: {node_id": "slider_a: {node_id: 2, counts_per_meter: 100000000, following_error: 0.002, "
-                          "homing: {method: 21, position: 0.001, speeds: [0.5, 0.05], acceleration: 5.0}}",
-    "slider_b: {node_id": "slider_b: {node_id: 3, counts_per_meter: 100000000, following_error: 0.002, "
-                          "homing: {method: 34, position: 0.8, speeds: [0.5, 0.05], acceleration: 5.0}}",
-}
 
 
 @pytest.fixture
