@@ -57,6 +57,15 @@ def _connect(path) -> socket.socket:
     return sock
 
 
+def _try_to_send(sock: socket.socket, line: bytes) -> None:
+    """Send as a refused peer would: the server refuses at accept, writes why and closes,
+    so the send may meet a closed connection (EPIPE); the refusal is still there to read."""
+    try:
+        sock.sendall(line)
+    except BrokenPipeError:
+        pass
+
+
 def _ask(sock: socket.socket, line: bytes) -> dict:
     sock.sendall(line)
     return json.loads(sock.makefile("rb").readline())
@@ -229,7 +238,7 @@ def test_a_peer_of_another_user_is_refused_by_its_kernel_credentials(tmp_path):
     recorder = Recorder()
     with ControlServer(tmp_path, recorder.submit, recorder.status, ceiling=CEILING, uid=os.getuid() + 1) as server:
         with _connect(server.path) as sock:
-            sock.sendall(b'{"cmd": "hold"}\n')
+            _try_to_send(sock, b'{"cmd": "hold"}\n')
             reader = sock.makefile("rb")
             answer = json.loads(reader.readline())
             assert answer == {"ok": False, "error": f"refused: the peer's user {os.getuid()} is not the run's "
@@ -253,7 +262,7 @@ def _as_other_user(path, answers):
     except PermissionError:
         answers.put("EACCES")
         return
-    sock.sendall(b'{"cmd": "estop"}\n')
+    _try_to_send(sock, b'{"cmd": "estop"}\n')
     answers.put(sock.makefile("rb").readline().decode())
 
 
