@@ -1,9 +1,9 @@
 """Commissioning on a real SocketCAN vcan0: every operation a separate `orthoglide` process,
 the simulated drives `orthoglide sim-drives` processes that keep their state between them.
 
-Run through tools/with-vcan, as the other vcan tests (20 ms cycle: the guest is slow). What
-does not need the processes and the real bus (the refusals of run, move and jog) is the host
-tests' (test_machine_ops.py): the guest runs each command about twelve times slower.
+Run through tools/with-vcan, as the other vcan tests (20 ms cycle: the guest is slow). The
+refusals of move and jog are the host tests' (test_machine_ops.py): the guest runs each
+command about twelve times slower.
 """
 
 from __future__ import annotations
@@ -58,6 +58,9 @@ def test_commissioning_across_processes_on_vcan0(tmp_path, machine_path, bench):
     before = status(machine_path)
     assert [d["counts"] for d in before["drives"]] == home_counts_of(machine)
     assert [d["referenced"] for d in before["drives"]] == ["no"] * 3
+    refused = command("run", str(machine_path.parent / "job.yaml"), *BUS, "--log", str(tmp_path / "run"),
+                      "--no-realtime")
+    assert refused.returncode == 2 and "slider_b, slider_a, table not referenced" in refused.stderr, refused.stderr
 
     homed = command("home", "--machine", str(machine_path), *BUS, "--log", str(tmp_path / "home"))
     assert homed.returncode == 0, homed.stderr
@@ -72,6 +75,13 @@ def test_commissioning_across_processes_on_vcan0(tmp_path, machine_path, bench):
     moved = command("move", "--machine", str(machine_path), "--joints", *map(str, target), *BUS,
                     "--log", str(tmp_path / "move"), "--no-realtime")
     assert moved.returncode == 0, moved.stderr
+    counts = np.array([d["counts"] for d in status(machine_path)["drives"]])
+    assert np.abs(counts - encode(machine, target[None])[0]).max() <= 1
+
+    jogged = command("jog", "--machine", str(machine_path), "table", "0.05", *BUS, "--log", str(tmp_path / "jog"),
+                     "--no-realtime")
+    assert jogged.returncode == 0, jogged.stderr
+    target[0] += 0.05
     counts = np.array([d["counts"] for d in status(machine_path)["drives"]])
     assert np.abs(counts - encode(machine, target[None])[0]).max() <= 1
 
