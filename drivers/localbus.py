@@ -114,12 +114,15 @@ class LocalBus(can.BusABC):
     def _add(self, peer: socket.socket) -> None:
         peer.setblocking(False)
         self._peers[peer.fileno()] = peer
-        self._sending = tuple(self._peers.items())
+        self._peers_changed()
         self._poll.register(peer, select.EPOLLIN)
+
+    def _peers_changed(self) -> None:
+        self._sending = tuple(self._peers.items())       # `send` iterates a snapshot, no copy per frame
 
     def _drop(self, fd: int) -> None:
         peer = self._peers.pop(fd)
-        self._sending = tuple(self._peers.items())
+        self._peers_changed()
         self._poll.unregister(peer)
         peer.close()
 

@@ -8,6 +8,7 @@ consistency, and counts what it was told it lost.
 from __future__ import annotations
 
 import multiprocessing
+import struct
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ import pytest
 from orthoglide.servo.shared import Ring, Slot
 
 RECORD = np.dtype([("index", "<u8"), ("check", "<u8"), ("targets", "<i4", 3), ("value", "<f8")])
+PACKED = struct.Struct("<QQ3id")                    # RECORD, byte for byte
 CONTEXT = multiprocessing.get_context("spawn")      # as the servo process will be started
 
 
@@ -51,8 +53,7 @@ def publish(name, capacity, count):
     """A publisher that never waits for its readers (the state ring)."""
     ring = Ring.attach(name, RECORD, capacity)
     for i in range(count):
-        fill(ring.write_one(), i)
-        ring.publish_one()
+        ring.pack_one(PACKED, i, i * 7 + 3, i, -i, 2 * i, i / 4.0)          # what `fill` writes
     ring.close()
 
 

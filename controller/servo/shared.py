@@ -103,15 +103,6 @@ class Ring(_Block):
         self.records[:count - first] = records[first:]
         self._counters["head"] = head + count
 
-    def write_one(self) -> np.ndarray:
-        """The record at the head, to fill in place before `publish_one` (no allocation)."""
-        head = self.head
-        self._counters["reserved"] = head + 1
-        return self.records[head % self.capacity]
-
-    def publish_one(self) -> None:
-        self._counters["head"] = self.head + 1
-
     def pack_one(self, packer: struct.Struct, *values) -> None:
         """One record packed by `packer` (the dtype's layout, byte for byte) into the head's
         slot, then published: a record per call with no numpy call on the record's fields."""
