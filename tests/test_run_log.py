@@ -10,6 +10,8 @@ import resource
 import signal
 import subprocess
 import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -39,6 +41,45 @@ def test_a_run_log_that_cannot_be_written_stops_the_job_with_one_line(tmp_path):
     assert (tmp_path / "run" / "bus.log").stat().st_size == FILE_LIMIT
     feedback = np.genfromtxt(tmp_path / "run" / "feedback.csv", delimiter=",", skip_header=1)
     assert len(feedback) == summary["cycles"]                   # the feedback is whole up to the stop
+
+
+def test_a_reply_received_before_the_send_returns_is_recorded_after_the_request():
+    """A drive may answer before the bus's send returns (virtual bus, a busy host): the
+    capture, recording from two threads, must still put the request first in bus.log."""
+    import queue
+
+    import can
+
+    from orthoglide.drivers import frames
+    from orthoglide.servo.runlog import FRAME, CapturedBus, FrameReader
+    from orthoglide.servo.shared import Ring
+
+    class AnsweringBus(can.BusABC):
+        """Answers every frame at once, and returns from send only 50 ms later."""
+        def __init__(self):
+            self.answers = queue.Queue()
+            super().__init__(channel="answering")
+
+        def send(self, msg, timeout=None):
+            self.answers.put(frames.message(0x700 + msg.data[1], b"\x00"))
+            time.sleep(0.05)                  # the receiver, unhindered, records the answer meanwhile
+
+        def _recv_internal(self, timeout):
+            try:
+                return self.answers.get(timeout=timeout), False
+            except queue.Empty:
+                return None, False
+
+    ring = Ring(FRAME, 64)
+    bus = CapturedBus(AnsweringBus(), ring)
+    receiver = threading.Thread(target=lambda: [bus.recv(1.0) for _ in range(3)])
+    receiver.start()
+    for node in (1, 2, 3):
+        bus.send(frames.message(0x000, bytes([0x82, node])))
+    receiver.join()
+    messages, _ = FrameReader(ring).take()
+    assert [m.arbitration_id for m in messages] == [0x000, 0x701, 0x000, 0x702, 0x000, 0x703]
+    bus.shutdown()
 
 
 def test_the_capture_records_both_directions_in_order_and_keeps_nothing_per_frame(tmp_path):

@@ -83,7 +83,8 @@ class CapturedBus(can.BusABC):
     allocation, and the run log's writer in the main process reads the ring
     (`FrameReader`); frames it was too slow to read before the ring came round are a
     failure of the run log. Sends and receives of bring-up come from two threads (the
-    caller's, canopen's notifier): a lock keeps the ring's one-writer rule.
+    caller's, canopen's notifier): a lock keeps the ring's one-writer rule, and is held
+    across a send, so that a reply the notifier receives meanwhile is recorded after it.
     """
 
     def __init__(self, bus: can.BusABC, frames: Ring):
@@ -94,9 +95,10 @@ class CapturedBus(can.BusABC):
         super().__init__(channel=bus.channel_info)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        stamp = time.time()
-        self.bus.send(msg, timeout)
-        self._record(msg, stamp, 0)
+        with self._lock:                # a reply received meanwhile is recorded after this frame, not before
+            stamp = time.time()
+            self.bus.send(msg, timeout)
+            self._put(msg, stamp, 0)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self.bus.recv(timeout)
@@ -105,10 +107,14 @@ class CapturedBus(can.BusABC):
         return msg, True
 
     def _record(self, msg: can.Message, stamp: float, received: int) -> None:
+        with self._lock:
+            self._put(msg, stamp, received)
+
+    def _put(self, msg: can.Message, stamp: float, received: int) -> None:
         data = bytes(msg.data[:8])              # CAN FD: the first 8 bytes (the controller sends none)
         flags = received | msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
-        with self._lock:                        # dlc: the data's length (a reused message may carry a stale one)
-            self._frames.pack_one(_FRAME_RECORD, stamp, msg.arbitration_id, flags, len(data), data)
+        # dlc: the data's length (a reused message may carry a stale one)
+        self._frames.pack_one(_FRAME_RECORD, stamp, msg.arbitration_id, flags, len(data), data)
 
     def shutdown(self) -> None:
         super().shutdown()              # stops the periodic tasks (the heartbeat) first
