@@ -17,7 +17,9 @@ joints:                               # metres, m/s, m/s^2, m/s^3; each may set 
 
 drives:                               # CANopen node ids; counts per metre of joint travel; each may
                                       # set eds (its EDS or DCF, relative to this file; default the
-                                      # project's), fatal_statusword_bits (e.g. [7, 11]) and
+                                      # project's), fatal_statusword_bits (e.g. [7, 11]),
+                                      # quick_stop_deceleration (m/s^2, the E-stop's ramp,
+                                      # 0x6085; default the joint's max_acceleration) and
                                       # homing: absolute (the default: the position is trusted) or
                                       # {method, position, speeds, acceleration} and a top-level
                                       # homing_order (see the README, "Commissioning")

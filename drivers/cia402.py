@@ -70,12 +70,14 @@ ABORT_CONNECTION_OPTION: Final =    Entry(0x6007, 0, 16)   # Abort connection op
 ERROR_CODE: Final =                 Entry(0x603F, 0, 16)   # Error code (last EMCY code)
 CONTROLWORD: Final =                Entry(0x6040, 0, 16)   # Controlword
 STATUSWORD: Final =                 Entry(0x6041, 0, 16)   # Statusword
+QUICK_STOP_OPTION_CODE: Final =     Entry(0x605A, 0, 16)   # Quick stop option code (see QUICK_STOP_RAMPS)
 MODES_OF_OPERATION: Final =         Entry(0x6060, 0, 8)    # Modes of operation
 MODES_OF_OPERATION_DISPLAY: Final = Entry(0x6061, 0, 8)    # Modes of operation display
 POSITION_ACTUAL_VALUE: Final =      Entry(0x6064, 0, 32)   # Position actual value (counts)
 FOLLOWING_ERROR_WINDOW: Final =     Entry(0x6065, 0, 32)   # Following error window (counts)
 TARGET_POSITION: Final =            Entry(0x607A, 0, 32)   # Target position (counts)
 HOME_OFFSET: Final =                Entry(0x607C, 0, 32)   # Home offset (counts): position actual value at home
+QUICK_STOP_DECELERATION: Final =    Entry(0x6085, 0, 32)   # Quick stop deceleration (counts/s^2)
 HOMING_METHOD: Final =              Entry(0x6098, 0, 8)    # Homing method (see HOMING_METHODS)
 HOMING_SPEED_SWITCH: Final =        Entry(0x6099, 1, 32)   # Homing speeds: during search for switch (counts/s)
 HOMING_SPEED_ZERO: Final =          Entry(0x6099, 2, 32)   # Homing speeds: during search for zero (counts/s)
@@ -106,6 +108,11 @@ ABORT_CONNECTION_NONE: Final = 0
 ABORT_CONNECTION_FAULT: Final = 1
 ABORT_CONNECTION_DISABLE_VOLTAGE: Final = 2
 ABORT_CONNECTION_QUICK_STOP: Final = 3
+# Quick stop option code (0x605A): the codes that decelerate on the quick stop ramp (0x6085),
+# then go to SWITCH ON DISABLED (2) or stay in QUICK STOP ACTIVE, holding the position (6)
+QUICK_STOP_RAMP_THEN_DISABLE: Final = 2
+QUICK_STOP_RAMP_THEN_HOLD: Final = 6
+QUICK_STOP_RAMPS: Final = (QUICK_STOP_RAMP_THEN_DISABLE, QUICK_STOP_RAMP_THEN_HOLD)
 
 DEVICE_PROFILE_DRIVES: Final = 402   # device type (0x1000) bits 0..15 of a CiA 402 drive
 

@@ -128,6 +128,18 @@ def watchdog_configuration(controller_node_id: int | None,
             (ds.ERROR_BEHAVIOUR, ds.ERROR_BEHAVIOUR_PRE_OPERATIONAL))
 
 
+def quick_stop_configuration(od: canopen.ObjectDictionary,
+                             deceleration: int | None) -> tuple[tuple[ds.Entry, int], ...]:
+    """The SDO writes that make a quick stop (the E-stop's) decelerate on the quick stop ramp:
+    0x6085 = deceleration (counts/s^2) and, where the drive lets it be written, 0x605A = 6
+    (ramp, then hold in QUICK STOP ACTIVE: the controller disables once every axis is at rest).
+    A read-only 0x605A is checked by `Cia402Drive.configure` instead."""
+    writes = () if deceleration is None else ((ds.QUICK_STOP_DECELERATION, deceleration),)
+    if edsfile.has(od, ds.QUICK_STOP_OPTION_CODE) and od.get_variable(*ds.QUICK_STOP_OPTION_CODE[:2]).writable:
+        writes += ((ds.QUICK_STOP_OPTION_CODE, ds.QUICK_STOP_RAMP_THEN_HOLD),)
+    return writes
+
+
 def csp_layouts(od: canopen.ObjectDictionary, node_id: int, eds_name: str) -> tuple[PdoLayout, PdoLayout]:
     """RPDO1's and TPDO1's layouts in a drive's object dictionary; a `DriveError` naming
     the object, before anything is written, if its EDS cannot do what CSP needs."""
@@ -159,16 +171,19 @@ class Cia402Drive:
                  heartbeat_period: float, following_error_window: int,
                  eds: str | Path = EDS_PATH, timeout: float = 1.0, boot_timeout: float = 5.0,
                  mode_timeout: float = MODE_SWITCH_TIMEOUT, nmt_reset: str = 'communication',
-                 controller_node_id: int | None = None, consumer_time: float = 0.3):
+                 controller_node_id: int | None = None, consumer_time: float = 0.3,
+                 quick_stop_deceleration: int | None = None):
         """following_error_window: counts (0x6065); timeout: for each state machine walk;
         nmt_reset: 'communication' (default), 'node' or 'none' (see `configure`);
-        controller_node_id: whose heartbeat the drive consumes, for consumer_time s."""
+        controller_node_id: whose heartbeat the drive consumes, for consumer_time s;
+        quick_stop_deceleration: counts/s^2 (0x6085), None: the drive's own."""
         self.id = node_id
         self.od = _load_eds(eds, node_id)
         self.eds_name = Path(eds).name
         self.nmt_reset = NMT_RESETS[nmt_reset]
         writes = (csp_configuration(node_id, cycle_time, heartbeat_period, following_error_window)
-                  + watchdog_configuration(controller_node_id, consumer_time))
+                  + watchdog_configuration(controller_node_id, consumer_time)
+                  + quick_stop_configuration(self.od, quick_stop_deceleration))
         self.configuration = tuple((e, v) for e, v in writes if edsfile.has(self.od, e) or e in REQUIRED)
         self.rpdo_layout, self.tpdo_layout = csp_layouts(self.od, node_id, self.eds_name)
         self.timeout = timeout
@@ -257,10 +272,11 @@ class Cia402Drive:
     def configure(self) -> None:
         """Check that the node is a CSP servo, then configure it (NMT pre-operational).
 
-        Reads first (device type, 0x6502), writing nothing to a drive that cannot do
-        CSP; then: every PDO besides RPDO1 and TPDO1 disabled (COB-ID bit 31), RPDO1 and
-        TPDO1 mapped (`csp_configuration`), the heartbeat watchdogs
-        (`watchdog_configuration`), each write only where the drive has the object;
+        Reads first (device type, 0x6502, a read-only 0x605A), writing nothing to a drive
+        that cannot do CSP or would not ramp on a quick stop; then: every PDO besides RPDO1
+        and TPDO1 disabled (COB-ID bit 31), RPDO1 and TPDO1 mapped (`csp_configuration`),
+        the heartbeat watchdogs (`watchdog_configuration`), the quick stop ramp
+        (`quick_stop_configuration`), each write only where the drive has the object;
         then 0x6060 = CSP, and 0x6061 polled until it shows CSP or `mode_timeout`.
         """
         device_type = self.read(ds.DEVICE_TYPE)
@@ -268,6 +284,12 @@ class Cia402Drive:
             raise DriveError(self.id, self.known_state,
                              f"device type 0x{device_type:08X} is not a CiA 402 drive")
         _check_modes(self.id, self.known_state, self.read(ds.SUPPORTED_DRIVE_MODES), "0x6502 read from the drive")
+        if self.has(ds.QUICK_STOP_OPTION_CODE) and all(e != ds.QUICK_STOP_OPTION_CODE for e, _ in self.configuration):
+            code = self.read(ds.QUICK_STOP_OPTION_CODE)
+            if code not in ds.QUICK_STOP_RAMPS:
+                raise DriveError(self.id, self.known_state, f"quick stop option code (0x605A, read-only) is {code}: "
+                                 "an E-stop would not decelerate on the quick stop ramp (0x6085), as codes "
+                                 f"{' and '.join(map(str, ds.QUICK_STOP_RAMPS))} do")
         logger.info("drive %d: vendor 0x%08X product 0x%08X", self.id,
                     self.read(ds.VENDOR_ID) if self.has(ds.VENDOR_ID) else 0,
                     self.read(ds.PRODUCT_CODE) if self.has(ds.PRODUCT_CODE) else 0)
@@ -368,14 +390,19 @@ class DriveGroup:
                  eds: str | Path | Sequence[str | Path] = EDS_PATH, timeout: float = 1.0,
                  boot_timeout: float = 5.0, mode_timeout: float = MODE_SWITCH_TIMEOUT,
                  nmt_reset: str = 'communication', controller_node_id: int | None = None,
-                 controller_heartbeat_period: float = 0.1):
+                 controller_heartbeat_period: float = 0.1,
+                 quick_stop_decelerations: Sequence[int | None] | None = None):
         """following_error_windows: counts, one per node (0x6065); eds: one file for all
         drives or one per drive; controller_node_id: the id the controller's heartbeat
         (every controller_heartbeat_period s) goes out with, which each drive consumes
-        with a consumer time of HEARTBEAT_TIMEOUT_PERIODS periods (None: no watchdog)."""
+        with a consumer time of HEARTBEAT_TIMEOUT_PERIODS periods (None: no watchdog);
+        quick_stop_decelerations: counts/s^2, one per node (0x6085; None: the drives' own)."""
         if len(following_error_windows) != len(node_ids):
             raise ValueError(f"{len(following_error_windows)} following error windows "
                              f"for {len(node_ids)} drives")
+        decelerations = [None] * len(node_ids) if quick_stop_decelerations is None else list(quick_stop_decelerations)
+        if len(decelerations) != len(node_ids):
+            raise ValueError(f"{len(decelerations)} quick stop decelerations for {len(node_ids)} drives")
         files = [eds] * len(node_ids) if isinstance(eds, (str, Path)) else list(eds)
         if len(files) != len(node_ids):
             raise ValueError(f"{len(files)} EDS files for {len(node_ids)} drives")
@@ -392,8 +419,10 @@ class DriveGroup:
                         following_error_window=window, eds=path, timeout=timeout,
                         boot_timeout=boot_timeout, mode_timeout=mode_timeout, nmt_reset=nmt_reset,
                         controller_node_id=controller_node_id,
-                        consumer_time=HEARTBEAT_TIMEOUT_PERIODS * controller_heartbeat_period)
-            for node_id, window, path in zip(self.node_ids, following_error_windows, files))
+                        consumer_time=HEARTBEAT_TIMEOUT_PERIODS * controller_heartbeat_period,
+                        quick_stop_deceleration=deceleration)
+            for node_id, window, path, deceleration in zip(self.node_ids, following_error_windows, files,
+                                                           decelerations))
         self.rpdo_layout, self.tpdo_layout = self.drives[0].rpdo_layout, self.drives[0].tpdo_layout
         for drive in self.drives:
             if drive.rpdo_layout != self.rpdo_layout or drive.tpdo_layout.dtype != self.tpdo_layout.dtype:

@@ -51,8 +51,9 @@ safe torque off input does: statusword 0x0240), 'warning' (statusword bit 7 set)
 
 What the simulation leaves out: bus timing (frames take no time, as on python-can's
 virtual bus, which does not implement rate limiting or ID arbitration); time between
-SYNCs (the servo moves only on SYNC); the quick stop ramp (the drive stops at once and
-stays in QUICK STOP ACTIVE, quick stop option code 6); the fault reaction time (FAULT
+SYNCs (the servo moves only on SYNC); quick stop option codes other than 2 and 6 (the
+ramp at 0x6085 from the last cycle's velocity, then SWITCH ON DISABLED or QUICK STOP
+ACTIVE: any other code stops at once and stays); the fault reaction time (FAULT
 REACTION ACTIVE is passed through at once) and any brake; the following error time out
 (0x6066: the first cycle over the window faults); reactions to leaving NMT OPERATIONAL
 (the 402 state is kept); RTR and event-driven TPDOs (types 254 and 255 send nothing,
@@ -205,6 +206,7 @@ class SimulatedDrive:
         self.mode_switch_delay = mode_switch_delay
         self.position = float(position)       # counts, the servo's output
         self.sampled = round(self.position)    # counts, the position of the last SYNC
+        self.velocity = 0.0                    # counts/s, of the last cycle moved
         self.faults: set[str] = set()          # injected, see FAULTS
         od = self.node.object_dictionary
         self.pdos = tuple(_Pdo(p, node_id) for p in eds.pdos(od))
@@ -322,7 +324,11 @@ class SimulatedDrive:
             else:
                 self.demand = self.target
                 if 'following_error' not in self.faults:
-                    self.position += self.lag * (self.demand - self.position)
+                    step = self.lag * (self.demand - self.position)
+                    self.position += step
+                    self.velocity = step / self._period
+        elif self.state == 'QUICK STOP ACTIVE' and self.velocity:
+            self._quick_stop_ramp()
         self._update_statusword()
         due = []
         for pdo in self.sync_tpdos:
@@ -418,6 +424,19 @@ class SimulatedDrive:
             logger.info("drive %d: homed, position %d counts", self.id, offset)
         self._update_statusword()
 
+    def _quick_stop_ramp(self) -> None:
+        """One cycle of the quick stop ramp: the velocity down by 0x6085 (counts/s^2) at once
+        where the option code (0x605A) ramps on it, at once to rest where it does not."""
+        option = self._value(ds.QUICK_STOP_OPTION_CODE, ds.QUICK_STOP_RAMP_THEN_HOLD)
+        deceleration = self._value(ds.QUICK_STOP_DECELERATION, 0) if option in ds.QUICK_STOP_RAMPS else 0
+        before = self.velocity
+        self.velocity = 0.0 if not deceleration else math.copysign(
+            max(abs(before) - deceleration * self._period, 0.0), before)
+        self.position += (before + self.velocity) / 2 * self._period
+        self.demand = self.position
+        if not self.velocity and option == ds.QUICK_STOP_RAMP_THEN_DISABLE:
+            self._enter('SWITCH ON DISABLED')
+
     def _enter(self, state: str) -> None:
         reset = self.state == 'FAULT' and state == 'SWITCH ON DISABLED'     # 15: fault reset
         if reset:
@@ -428,6 +447,8 @@ class SimulatedDrive:
         if state != 'OPERATION ENABLED':
             self.homing = None                # leaving it interrupts homing
         self.demand = self.position           # enabling holds the position; so does stopping
+        if state != 'QUICK STOP ACTIVE':
+            self.velocity = 0.0               # only the quick stop ramp goes on moving
         self._update_statusword()
         if reset:
             self._persisting_fault()

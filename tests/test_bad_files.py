@@ -170,6 +170,16 @@ MACHINE_CASES = [
                                        "home:": "home: [0.0, 0.75, 0.75]\nhoming_order: [slider_a]"},
      "slider_a: {node_id", "drives.slider_a.homing",
      r"drive 2 cannot home: its EDS ipos-like.eds has no 0x607C:0, 0x6098:0, 0x6099:1, 0x6099:2, 0x609A:0"),
+    # the E-stop's ramp (issue 14)
+    ("a negative quick stop deceleration", {"slider_a: {node_id": SLIDER_A + "quick_stop_deceleration: -5}"},
+     "slider_a: {node_id", "drives.slider_a.quick_stop_deceleration", r"must be > 0 m/s\^2, got -5"),
+    ("a quick stop deceleration past 0x6085's range", {"slider_a: {node_id": SLIDER_A + "quick_stop_deceleration: 50}"},
+     "slider_a: {node_id", "drives.slider_a.quick_stop_deceleration",
+     r"is 5000000000 counts/s\^2: 0x6085 takes 1..4294967295"),
+    ("a quick stop deceleration for a drive without 0x6085", {"slider_a: {node_id": SLIDER_A +
+                                                              f"eds: {IPOS}, quick_stop_deceleration: 10}}"},
+     "slider_a: {node_id", "drives.slider_a.quick_stop_deceleration",
+     r"drive 2's EDS ipos-like.eds has no quick stop deceleration \(0x6085\): the drive's own ramp"),
 ]
 
 JOB_CASES = [
@@ -289,3 +299,17 @@ def test_a_path_leaving_the_workspace_names_point_and_time(capsys, job_files):
 def test_the_shipped_machine_file_is_valid():
     from orthoglide.config.machine import load_machine
     assert load_machine(MACHINE_FILE).drives[0].node_id == 1
+
+
+def test_the_quick_stop_deceleration_is_the_joints_max_acceleration_unless_given(tmp_path):
+    """Where the drive has 0x6085 the E-stop ramp is set, by default at the joint's max
+    acceleration; where it has none it is the drive's own; the E-stop lasts the longest ramp."""
+    from orthoglide.config.machine import load_machine, quick_stop_counts
+    path = tmp_path / "machine.yaml"
+    path.write_text(machine_text(**{"slider_a: {node_id": SLIDER_A + "quick_stop_deceleration: 40}",
+                                    "slider_b: {node_id": f"slider_b: {{node_id: 3, counts_per_meter: 100000000, "
+                                                          f"following_error: 0.002, eds: {IPOS}}}"}))
+    machine = load_machine(path)
+    assert [d.quick_stop_deceleration for d in machine.drives] == [5.0, 40.0, None]
+    assert [quick_stop_counts(d) for d in machine.drives] == [500_000_000, 4_000_000_000, None]
+    assert machine.quick_stop_time == max(1.0 / 5.0, 2.0 / 40.0, 2.0 / 20.0)

@@ -212,6 +212,60 @@ def test_bring_up_writes_the_disables_the_tpdo1_timers_and_the_watchdogs(benches
     assert ipos.index((0x1800, 5, 0)) < ipos.index((0x1800, 1, 0x40000182))   # while TPDO1 is invalid
 
 
+def test_bring_up_sets_the_quick_stop_ramp_where_the_drive_lets_it(benches):
+    """EPOS4: 0x6085 and 0x605A writable, both written; iPOS-like: no 0x6085, 0x605A read-only
+    (6, a ramp), only read."""
+    bench = benches([EPOS4, IPOS])
+    bench.open_group(quick_stop_decelerations=[2_000_000, None]).configure()
+    seen = bench.frames()
+    epos = sdo_downloads(seen, 1)
+    assert (0x6085, 0, 2_000_000) in epos and (0x605A, 0, ds.QUICK_STOP_RAMP_THEN_HOLD) in epos
+    assert epos.index((0x605A, 0, 6)) < epos.index((0x6060, 0, 8))
+    assert not any(w[0] in (0x6085, 0x605A) for w in sdo_downloads(seen, 2))
+    assert bench.sims.drives[1].node.sdo[0x6085].raw == 2_000_000
+
+
+def test_a_read_only_quick_stop_option_that_would_not_ramp_is_refused_before_any_write(benches, tmp_path):
+    coasting = tmp_path / "coasting.eds"          # the iPOS-like file with 0x605A = 0: disable drive, coast
+    text = IPOS.read_bytes().decode("cp1252")
+    start = text.index("[605A]")
+    default = text.index("DefaultValue=6", start)
+    coasting.write_bytes((text[:default] + "DefaultValue=0" + text[default + len("DefaultValue=6"):]).encode("cp1252"))
+    bench = benches(coasting)
+    with pytest.raises(DriveError, match=r"drive 1 .*quick stop option code \(0x605A, read-only\) is 0: an E-stop "
+                                         r"would not decelerate on the quick stop ramp"):
+        bench.open_group().configure()
+    assert sdo_downloads(bench.frames(), 1) == []
+
+
+def test_a_drive_that_disables_after_its_quick_stop_ramp_is_accepted_and_ramps(benches, tmp_path):
+    """Quick stop option code 2 (read-only): the drive ramps at 0x6085, then SWITCH ON DISABLED."""
+    ramping = tmp_path / "ramp-then-disable.eds"
+    text = Path(EDS_PATH).read_text()
+    start = text.index("[605A]")
+    default = text.index("DefaultValue=6", start)
+    ramping.write_text(text[:default] + "DefaultValue=2" + text[default + len("DefaultValue=6"):])
+    bench = benches(ramping)
+    group = bench.open_group(quick_stop_decelerations=[1_000_000, 1_000_000])
+    start = group.bring_up()
+    targets = start.astype(np.int64)
+    for k in range(1, 41):                  # accelerate at 10^6 counts/s^2 for 40 ms: 40,000 counts/s
+        targets = start + round(1e6 * (k * 0.001) ** 2 / 2)
+        bench.cycles(1, targets)
+    time.sleep(0.01)
+    sim = bench.sims.drives[1]
+    moving = sim.velocity
+    for _ in range(80):                     # 40 ms of ramp at the same rate, then at rest
+        group.send_targets(targets, ds.CW_QUICK_STOP)
+        time.sleep(0.001)
+    time.sleep(0.05)
+    assert 30_000 < moving < 45_000
+    assert sim.velocity == 0.0 and sim.state == 'SWITCH ON DISABLED'
+    travelled = sim.position - (start[0] + round(1e6 * 0.04 ** 2 / 2))
+    assert abs(travelled - moving ** 2 / 2e6) < 0.1 * moving ** 2 / 2e6      # v^2 / 2a on the ramp (+ the lag)
+    group.bring_down()
+
+
 def test_modes_of_operation_display_is_polled_until_it_shows_csp(benches):
     bench = benches(IPOS, mode_switch_delay=0.1)
     assert bench.open_group().configure().tolist() == [100, -200]

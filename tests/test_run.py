@@ -12,6 +12,7 @@ import pytest
 
 from orthoglide.cli.main import main
 from orthoglide.config.job import load_job
+from orthoglide.config.machine import quick_stop_counts
 from orthoglide.run.run import RunFailed, home_counts_of, run_job
 from orthoglide.run.checks import check_job
 from orthoglide.stream.rate import validate_sent
@@ -19,7 +20,7 @@ from orthoglide.drivers.sim_drive import SimulatedDrives
 
 from conftest import PAPER_JOB
 from runcheck import (check_feedback_followed, check_startup_sequence, check_targets_are_the_validated_setpoints,
-                      read_feedback, read_frames, rpdo_targets)
+                      read_feedback, read_frames, rpdo_targets, sdo_download)
 
 SHORT_JOB = """machine: machine.yaml
 strategy: optimal
@@ -241,6 +242,30 @@ def test_an_e_stop_sends_the_quick_stop_controlword_to_every_drive_in_one_cycle(
     assert all(w == [0x000F] for w in words[:first]) and all(w == [0x0002] for w in words[first:])
     feedback = np.genfromtxt(tmp_path / "feedback.csv", delimiter=",", names=True)
     assert np.all(feedback["state"][first:] == 6) and first < len(short_job_targets(short_job, tmp_path))
+    check_quick_stop_ramps(frames, short_job.machine, first)
+
+
+def check_quick_stop_ramps(frames, machine, first):
+    """Bring-up wrote each drive's 0x6085 from the machine file, and after the E-stop (the
+    SYNC `first`) each drive's reported position decelerates on that ramp to rest, while the
+    quick stop is still being sent."""
+    for node, drive in zip(NODES, machine.drives):
+        assert [v for f in frames if (v := sdo_download(f, node, 0x6085)) is not None] == [quick_stop_counts(drive)]
+    # every SYNC is answered by one TPDO1 of each drive, in order (the first SYNC comes after
+    # NMT start), though an answer may be logged after the next SYNC: the k-th answers the k-th
+    answers = [[struct.unpack("<Hi", data)[1] for cob, data in frames if cob == 0x180 + node] for node in NODES]
+    count = min(map(len, answers))
+    positions = np.array([a[:count] for a in answers], float).T[first:]              # counts at each SYNC
+    velocity = np.diff(positions, axis=0)                                             # counts per cycle
+    cycle = machine.motion.cycle_time
+    for axis, drive in enumerate(machine.drives):
+        step = drive.quick_stop_deceleration * drive.counts_per_meter * cycle ** 2     # counts per cycle, per cycle
+        v0 = abs(velocity[1, axis])
+        at_rest = int(np.argmax(np.abs(velocity[1:, axis]) < 1.0)) + 1
+        assert np.all(np.abs(np.diff(velocity[1:at_rest + 1, axis])) <= step * 1.001 + 2), drive.name
+        assert at_rest >= v0 / step - 2, (drive.name, at_rest, v0 / step)             # a ramp, not a stop at once
+        assert np.all(np.abs(velocity[at_rest:, axis]) < 1.0), drive.name               # and then at rest
+    assert len(velocity) > machine.quick_stop_time / cycle                              # sent for the whole ramp
 
 
 def short_job_targets(job, directory):

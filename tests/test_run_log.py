@@ -78,7 +78,10 @@ def test_a_reply_received_before_the_send_returns_is_recorded_after_the_request(
         bus.send(frames.message(0x000, bytes([0x82, node])))
     receiver.join()
     messages, _ = FrameReader(ring).take()
-    assert [m.arbitration_id for m in messages] == [0x000, 0x701, 0x000, 0x702, 0x000, 0x703]
+    order = [(m.arbitration_id, bytes(m.data)) for m in messages]
+    assert len(order) == 6
+    for node in (1, 2, 3):                    # each answer after its request (the requests may come first)
+        assert order.index((0x000, bytes([0x82, node]))) < order.index((0x700 + node, b"\x00")), order
     bus.shutdown()
 
 

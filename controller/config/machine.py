@@ -90,6 +90,8 @@ class Drive:
     rpdo_bytes: int = 6      # RPDO1 (controlword, target position) and TPDO1 (statusword,
     tpdo_bytes: int = 6      # position actual value) payloads, as the drive's EDS types them
     homing: Homing | None = None   # None: `homing: absolute`, the position is trusted as it is
+    quick_stop_deceleration: float | None = None   # m/s^2 (0x6085): an E-stop's ramp; None: the joint's
+                                                   # max_acceleration, where the drive has 0x6085
 
 
 @dataclass(frozen=True)
@@ -175,6 +177,13 @@ class Machine:
         """(3, 3): max velocity, acceleration and jerk (rows) of each joint (columns)."""
         return np.array([self.max_velocity, self.max_acceleration, self.max_jerk])
 
+    @property
+    def quick_stop_time(self) -> float:
+        """s: the longest an E-stop's quick stop ramp can take, from a joint's max velocity
+        (a drive with its own ramp counted at its joint's max acceleration)."""
+        return max(j.max_velocity / (d.quick_stop_deceleration or j.max_acceleration)
+                   for j, d in zip(self.joints, self.drives))
+
 
 def _axis(section: Section, key: str) -> tuple[np.ndarray, np.ndarray]:
     axis = section.section(key)
@@ -234,6 +243,7 @@ def _drives(root: Section, joints: tuple[Joint, ...]) -> tuple[Drive, ...]:
             d.number("offset", 0.0, unit="m"),
             d.number("following_error", above=0.0, unit="m"),
             eds, _fatal_status_mask(d), rpdo_bytes, tpdo_bytes, homing,
+            _quick_stop_deceleration(d, joint, node_id, eds),
         ))
         d.done()
     for key in drives.data:
@@ -297,6 +307,26 @@ def _homing(section: Section, joint: Joint, node_id: int, eds: str) -> Homing | 
         raise section.error("homing", f"drive {node_id} cannot home: {exc.detail}") from None
     h.done()
     return Homing(method, position, (speeds[0], speeds[1]), acceleration)
+
+
+def quick_stop_counts(drive: Drive) -> int | None:
+    """The drive's quick stop deceleration in counts/s^2 (0x6085), None: the drive's own."""
+    if drive.quick_stop_deceleration is None:
+        return None
+    return round(drive.quick_stop_deceleration * drive.counts_per_meter)
+
+
+def _quick_stop_deceleration(section: Section, joint: Joint, node_id: int, eds: str) -> float | None:
+    """`quick_stop_deceleration` (m/s^2, 0x6085), by default the joint's max_acceleration;
+    None where the drive has no 0x6085 and the machine file asks for none."""
+    has_object = edsfile.has(_object_dictionary(*_version(eds)), cia402.QUICK_STOP_DECELERATION)
+    if "quick_stop_deceleration" not in section:
+        return joint.max_acceleration if has_object else None
+    deceleration = section.number("quick_stop_deceleration", above=0.0, unit="m/s^2")
+    if not has_object:
+        raise section.error("quick_stop_deceleration", f"drive {node_id}'s EDS {Path(eds).name} has no "
+                            "quick stop deceleration (0x6085): the drive's own ramp is all an E-stop can use")
+    return deceleration
 
 
 def _version(path: str) -> tuple[str, int, int]:
@@ -506,6 +536,9 @@ def _check_encoding(root: Section, machine: Machine) -> None:
             raise section.error("following_error", f"is {window} counts: 0x6065 takes 1.."
                                 f"{cia402.FOLLOWING_ERROR_WINDOW_OFF - 1} counts "
                                 f"({cia402.FOLLOWING_ERROR_WINDOW_OFF} switches the check off)")
+        if drive.quick_stop_deceleration is not None and not 1 <= quick_stop_counts(drive) <= 0xFFFFFFFF:
+            raise section.error("quick_stop_deceleration", f"is {quick_stop_counts(drive)} counts/s^2: "
+                                "0x6085 takes 1..4294967295")
         if tolerance * drive.counts_per_meter < COUNTS_PER_PATH_TOLERANCE:
             raise section.error("counts_per_meter", f"one count is {1 / drive.counts_per_meter:.3g} m: "
                                 f"motion.path_tolerance ({tolerance:g} m) must span at least "

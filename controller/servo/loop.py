@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -104,7 +105,7 @@ class AxisChecks:
 RUNNING_MASK = cia402.SW_STATES['OPERATION ENABLED'][0] | cia402.SW_CSP_FOLLOWING_ERROR
 RUNNING = cia402.SW_STATES['OPERATION ENABLED'][1]
 HOLD_CYCLES = 20          # cycles at rest on the path after a stop before the loop ends (the drives settle)
-ESTOP_CYCLES = 100        # cycles the quick-stop controlword is sent after an E-stop
+ESTOP_CYCLES = 100        # cycles the quick-stop controlword is still sent after the drives' ramps
 _BIT_NAMES = {7: "warning", 8: "manufacturer-specific", 10: "target reached", 11: "internal limit active",
               14: "manufacturer-specific", 15: "manufacturer-specific"}
 
@@ -130,13 +131,16 @@ class ServoLoop:
     def __init__(self, drives, feed: SetpointFeed, cycle_time: float, checks: AxisChecks,
                  records: CycleRecords, stop: StopRequest,
                  stop_from: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
-                 operator: Operator, status: Slot | None = None, counts_per_row: np.ndarray | None = None):
+                 operator: Operator, status: Slot | None = None, counts_per_row: np.ndarray | None = None,
+                 quick_stop_time: float = 0.0):
         """stop_from(targets, velocity, acceleration): the joint-space stop's targets (counts) from a
         state; counts_per_row: (axes,) counts per row of the stream per m/s (cycle x counts/m x sign),
-        what the interpolation between rows needs."""
+        what the interpolation between rows needs; quick_stop_time: s, the drives' longest quick stop
+        ramp (`Machine.quick_stop_time`), for which an E-stop's controlword is sent before the end."""
         self.drives, self.feed, self.cycle_time, self.checks = drives, feed, cycle_time, checks
         self.records, self.stop, self.stop_from = records, stop, stop_from
         self.operator, self.status = operator, status
+        self.estop_cycles = math.ceil(quick_stop_time / cycle_time) + ESTOP_CYCLES
         self.counts_per_row = (np.asarray(counts_per_row, float) if counts_per_row is not None
                                else cycle_time * checks.counts_per_meter)
         self._worst = np.zeros(len(drives.node_ids))     # (axes,) m, so far
@@ -244,7 +248,7 @@ class ServoLoop:
                     break
                 target[:] = stopping[k]
             elif estop_at is not None:                                   # every drive's quick stop, this cycle
-                if i - estop_at >= ESTOP_CYCLES:
+                if i - estop_at >= self.estop_cycles:
                     break
                 controlword = cia402.CW_QUICK_STOP
             else:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from orthoglide.config.machine import Machine
+from orthoglide.config.machine import Machine, quick_stop_counts
 from orthoglide.drivers import cia402 as ds
 from orthoglide.drivers import homing
 from orthoglide.drivers.drive import DriveError, DriveGroup
@@ -77,7 +77,8 @@ def drive_group(machine: Machine, bus: can.BusABC, watchdog: bool = True) -> Dri
                                                for d in machine.drives],
                       eds=[d.eds for d in machine.drives], nmt_reset=machine.bus.nmt_reset,
                       controller_node_id=machine.bus.controller_node_id if watchdog else None,
-                      controller_heartbeat_period=machine.bus.controller_heartbeat_period)
+                      controller_heartbeat_period=machine.bus.controller_heartbeat_period,
+                      quick_stop_decelerations=[quick_stop_counts(d) for d in machine.drives])
 
 
 def not_referenced(machine: Machine, group: DriveGroup) -> list[str]:
@@ -145,7 +146,8 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
             operator = Operator(Rate(unit_ramp(rate, cycle), rate.ceiling), commands)
             per_row = cycle * np.array([d.counts_per_meter * d.sign for d in machine.drives])
             loop = ServoLoop(group, SetpointFeed(ring, total), cycle, spec.checks, records, stop,
-                             lambda *state: stop_targets(machine, *state), operator, status, per_row)
+                             lambda *state: stop_targets(machine, *state), operator, status, per_row,
+                             machine.quick_stop_time)
             with _realtime(spec.realtime):
                 cpu = time.process_time()
                 result = loop.run()                              # a fault inside is its result
