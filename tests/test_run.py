@@ -18,7 +18,7 @@ from orthoglide.run.checks import check_job
 from orthoglide.stream.rate import validate_sent
 from orthoglide.drivers.sim_drive import SimulatedDrives
 
-from conftest import PAPER_JOB
+from conftest import PAPER_JOB, machine_text
 from runcheck import (check_feedback_followed, check_startup_sequence, check_targets_are_the_validated_setpoints,
                       read_feedback, read_frames, rpdo_targets, sdo_download)
 
@@ -184,7 +184,8 @@ def test_tool_events_are_logged_at_their_cycle(job_files, tmp_path, request):
 
 def operate(directory, *commands):
     """An action for `run_with`: the commands, in order, through the run's control channel,
-    each waiting (up to 20 s) for the state it must lead to before the next."""
+    each waiting (up to 20 s) for the state it must lead to (a name, or a test of the
+    status) before the next."""
     from orthoglide.run.control import request
 
     def ask(message):
@@ -197,9 +198,10 @@ def operate(directory, *commands):
     def act(sims):
         for command, state in commands:
             assert ask(command)["ok"], command
+            reached = state if callable(state) else lambda status: status["state"] == state
             end = time.monotonic() + 20
             while state is not None and time.monotonic() < end:
-                if ask({"cmd": "status"})["status"]["state"] == state:
+                if reached(ask({"cmd": "status"})["status"]):
                     time.sleep(0.2)                  # and stays there a while
                     break
                 time.sleep(0.02)
@@ -223,6 +225,30 @@ def test_hold_and_resume_through_the_channel_stay_on_the_path_and_end_where_the_
     validate_sent(sent, feedback["tau"], stream, machine=job.machine)            # every limit, the path tolerance
     np.testing.assert_array_equal(sent[-1], targets[-1])                         # the job's own end
     assert len(sent) > len(targets) + held.sum()                                 # it took longer: the hold and ramps
+
+
+def test_an_override_of_100_50_120_percent_through_the_channel_keeps_the_limits_and_the_path(job_files, tmp_path,
+                                                                                              request):
+    """On a machine that keeps 60 % of acceleration and jerk for the rate (120 % fits), checked
+    on the frames: every target sent within the validation's limits and path tolerance at the
+    path time it was sent for, both overrides reached, and the job's own end."""
+    job = load_job(job_files(SHORT_JOB.replace("duration: 2.0", "duration: 6.0"),
+                             machine_text(**{"rate_reserve:": "rate_reserve: 0.6"})))
+    at_rate = lambda rate: lambda status: status["rate"] == rate       # noqa: E731
+    result = run_with(job, tmp_path, request, operate(tmp_path, ({"cmd": "override", "value": 50}, at_rate(0.5)),
+                                                      ({"cmd": "override", "value": 120}, at_rate(1.2))), at=1000)
+    assert result.loop.outcome == "completed"
+    sent = rpdo_targets(read_frames(tmp_path), NODES)
+    feedback = np.genfromtxt(tmp_path / "feedback.csv", delimiter=",", names=True)
+    start = json.loads((tmp_path / "summary.json").read_text())["start_pose"]
+    report = check_job(job, np.array(start), keep_stream=True)
+    validate_sent(sent, feedback["tau"], report.stream, machine=job.machine)
+    rates = feedback["rate"]
+    assert (rates == 0.5).sum() > 100 and (rates == 1.2).sum() > 100, (rates.min(), rates.max())
+    assert rates.max() == 1.2
+    steady = np.flatnonzero(rates == 1.2)[:100]
+    np.testing.assert_allclose(np.diff(feedback["tau"][steady]), 1.2)            # 120 %: 1.2 rows a cycle
+    np.testing.assert_array_equal(sent[-1], report.validation.targets[-1])       # the job's own end
 
 
 def test_an_e_stop_sends_the_quick_stop_controlword_to_every_drive_in_one_cycle(short_job, tmp_path, request):
