@@ -9,7 +9,12 @@ peak resident set (ru_maxrss of the child); the 10 s job is the baseline in the 
 The goals (issue 13): under 300 MB at every length, the 1 h job checked in under 20 s, the
 200,000 lines in under 30 s. Prints what it measures, also where it falls short, and a
 case the limits on input refuse (past 8 h) as refused. Asserts nothing.
+With --run-seconds S, each job is then run on the embedded default (local bus, simulated
+drives in a process of their own): the time from the command to the first SYNC in its
+bus.log, and the peak resident memory of the run's processes together over S seconds of
+motion, after which it is stopped as Ctrl-C stops it.
 Usage: tools/bench_long.py [--lengths 10s,10min,1h,8h] [--strategies optimal,global] [--gcode-lines N]
+                           [--run-seconds S]
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import argparse
 import math
 import resource
+import signal
 import subprocess
 import sys
 import tempfile
@@ -75,11 +81,55 @@ def measure(job: Path) -> tuple[float, float, int, str]:
     return wall, peak / 1024.0, done.returncode, last
 
 
+def session_pss_mb(session: int) -> float:
+    """MB resident in every process of a session (the run, its servo process, its simulated
+    drives), each shared page counted once across them (proportional set size)."""
+    total = 0
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            if int(stat[stat.rindex(")") + 2:].split()[3]) != session:       # field 6: the session id
+                continue
+            total += next(int(line.split()[1]) for line in (entry / "smaps_rollup").read_text().splitlines()
+                          if line.startswith("Pss:"))
+        except (OSError, ValueError, StopIteration):
+            continue                                                          # gone meanwhile, or a kernel thread
+    return total / 1024.0
+
+
+def measure_run(job: Path, seconds: float) -> tuple[float | None, float, str]:
+    """(s from `orthoglide run JOB` to its first SYNC in bus.log, peak MB of its processes, how it
+    ended): the run is given `seconds` after its first SYNC, then stopped as Ctrl-C stops it (a
+    hold on the path, then disable)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "run"
+        start = time.perf_counter()
+        run = subprocess.Popen([sys.executable, "-m", "orthoglide", "run", str(job), "--no-realtime", "--log", str(log)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        first, peak, stop_at = None, 0.0, math.inf
+        while run.poll() is None:
+            peak = max(peak, session_pss_mb(run.pid))
+            if first is None and (log / "bus.log").exists() and " 080#" in (log / "bus.log").read_text():
+                first = time.perf_counter() - start
+                stop_at = time.perf_counter() + seconds
+            if time.perf_counter() > stop_at:
+                run.send_signal(signal.SIGINT)
+                stop_at = math.inf
+            time.sleep(0.1)
+        err = run.stderr.read().strip().splitlines()
+        return first, peak, f"exit {run.returncode}" + (f": {err[-1][:90]}" if err and run.returncode not in (0, 130) else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--lengths", default="10s,10min,1h,8h", help=f"of {', '.join(LENGTHS)}")
     parser.add_argument("--strategies", default="optimal,global")
     parser.add_argument("--gcode-lines", type=int, default=200_000, help="0: no G-code case")
+    parser.add_argument("--run-seconds", type=float, default=0.0,
+                        help="also run each job on the embedded default: time to the first SYNC and the run's "
+                             "peak memory over this many seconds of motion (0: check only)")
     args = parser.parse_args(argv)
     lengths = [name for name in args.lengths.split(",") if name]
     unknown = [name for name in lengths if name not in LENGTHS]
@@ -98,8 +148,14 @@ def main(argv: list[str] | None = None) -> int:
             wall, peak, status, last = done.stdout.strip().split("\t")
             print(f"{name:<28} {float(wall):9.2f} {float(peak):9.1f}  {'OK' if status == '0' else 'refused'}: "
                   f"{last[:110]}", flush=True)
+        if args.run_seconds:
+            print(f"\n{'case':<28} {'1st SYNC s':>10} {'peak MB':>9}  outcome (run, {args.run_seconds:g} s of motion, "
+                  "then Ctrl-C; peak: the run, servo and simulated drives' processes together)")
+            for name, job in cases:
+                first, peak, ended = measure_run(job, args.run_seconds)
+                print(f"{name:<28} {'none' if first is None else f'{first:.2f}':>10} {peak:9.1f}  {ended}", flush=True)
     print(f"goals: peak < {GOALS['memory MB']:g} MB at every length, 1 h checked in < {GOALS['1h s']:g} s, "
-          f"200,000 G-code lines in < {GOALS['gcode s']:g} s")
+          f"its first SYNC within {GOALS['1h s']:g} s of `run`, 200,000 G-code lines in < {GOALS['gcode s']:g} s")
     return 0
 
 
