@@ -105,6 +105,18 @@ def test_least_norm_converges_under_step_refinement(job):
     assert errors[2] < 1e-7
 
 
+def test_least_norm_integrates_the_same_across_its_blocks(job, monkeypatch):
+    """The path is evaluated a block of steps at a time: blocks of 7 steps give the nodes of one block."""
+    law = build_time_law(job.path, job.path_limits)
+    length = float(law.sample(np.array([law.duration]))[0][0])
+    whole = redundancy.least_norm_nodes(job.machine, job.path.point, job.path.tangent, length, 0.1)
+    monkeypatch.setattr(redundancy, "LEAST_NORM_BLOCK", 7)
+    blocks = redundancy.least_norm_nodes(job.machine, job.path.point, job.path.tangent, length, 0.1)
+    assert len(whole[0]) > 7 * 100
+    for a, b in zip(whole, blocks):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
 def test_least_norm_moves_with_the_pseudo_inverse(job, plans):
     """d rho1/ds along the plan equals (J^+ dr/ds)_1 at the same poses."""
     plan = plans["least_norm"]

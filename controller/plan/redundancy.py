@@ -223,6 +223,9 @@ def _keep_best(point: np.ndarray, x: np.ndarray, value: np.ndarray, best_x: np.n
     best_k[point[first][better]] = value[first][better]
 
 
+LEAST_NORM_BLOCK = 4096       # steps of the least-norm integration whose path points are evaluated together
+
+
 def least_norm(machine: Machine, path_point, path_tangent, s: np.ndarray, rho1_start: float,
                step: float = 1e-3) -> np.ndarray:
     """rho1 at arc lengths s (sorted, s[-1] the path's end) integrating d rho/ds = J^+ dr_c/ds from rho1_start."""
@@ -240,24 +243,30 @@ def least_norm_nodes(machine: Machine, path_point, path_tangent, length: float, 
     geometry = machine.geometry
     steps = max(1, int(np.ceil(length / step)))
     h = length / steps
-    # the path at every node and midpoint, evaluated at once; only rho1 is sequential
-    half = np.linspace(0.0, length, 2 * steps + 1)
-    points, tangents = path_point(half).tolist(), path_tangent(half).tolist()
     rate = kin.least_norm_table_rate
     values = np.empty(steps + 1)
     slopes = np.empty(steps + 1)
     y = rho1_start
-    k1 = rate(geometry, points[0], y, tangents[0])
+    first = path_point(np.zeros(1))[0].tolist(), path_tangent(np.zeros(1))[0].tolist()
+    k1 = rate(geometry, first[0], y, first[1])
     values[0], slopes[0] = y, k1
+    i = 0
     try:
-        for i in range(steps):
-            mid, end = 2 * i + 1, 2 * i + 2
-            k2 = rate(geometry, points[mid], y + h / 2 * k1, tangents[mid])
-            k3 = rate(geometry, points[mid], y + h / 2 * k2, tangents[mid])
-            k4 = rate(geometry, points[end], y + h * k3, tangents[end])
-            y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            k1 = rate(geometry, points[end], y, tangents[end])
-            values[i + 1], slopes[i + 1] = y, k1
+        # the path at the nodes and midpoints of a block of steps, evaluated at once (a block
+        # at a time: Python floats for a whole long job would take gigabytes); only rho1 is sequential
+        for block in range(0, steps, LEAST_NORM_BLOCK):
+            count = min(LEAST_NORM_BLOCK, steps - block)
+            half = h * (2 * block + np.arange(2 * count + 1)) / 2
+            points, tangents = path_point(half).tolist(), path_tangent(half).tolist()
+            for j in range(count):
+                i = block + j
+                mid, end = 2 * j + 1, 2 * j + 2
+                k2 = rate(geometry, points[mid], y + h / 2 * k1, tangents[mid])
+                k3 = rate(geometry, points[mid], y + h / 2 * k2, tangents[mid])
+                k4 = rate(geometry, points[end], y + h * k3, tangents[end])
+                y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                k1 = rate(geometry, points[end], y, tangents[end])
+                values[i + 1], slopes[i + 1] = y, k1
     except (ValueError, ZeroDivisionError):      # the links cannot reach: no motion from here on
         values[i + 1:], slopes[i + 1:] = np.nan, np.nan
     return np.linspace(0.0, length, steps + 1), values, slopes
