@@ -48,6 +48,7 @@ from . import cia402 as ds
 from . import eds as edsfile
 from . import frames
 from .feedback import HEARTBEAT_TIMEOUT_PERIODS, Faults, Feedback
+from .outputs import Output, OutputAnswers, OutputError, OutputNodes
 from .pdo import PdoLayout, PdoLayoutError
 
 logger = logging.getLogger(__name__)
@@ -391,12 +392,14 @@ class DriveGroup:
                  boot_timeout: float = 5.0, mode_timeout: float = MODE_SWITCH_TIMEOUT,
                  nmt_reset: str = 'communication', controller_node_id: int | None = None,
                  controller_heartbeat_period: float = 0.1,
-                 quick_stop_decelerations: Sequence[int | None] | None = None):
+                 quick_stop_decelerations: Sequence[int | None] | None = None,
+                 outputs: Sequence[Output] = ()):
         """following_error_windows: counts, one per node (0x6065); eds: one file for all
         drives or one per drive; controller_node_id: the id the controller's heartbeat
         (every controller_heartbeat_period s) goes out with, which each drive consumes
         with a consumer time of HEARTBEAT_TIMEOUT_PERIODS periods (None: no watchdog);
-        quick_stop_decelerations: counts/s^2, one per node (0x6085; None: the drives' own)."""
+        quick_stop_decelerations: counts/s^2, one per node (0x6085; None: the drives' own);
+        outputs: the tool signals wired to output bits (see `orthoglide.drivers.outputs`)."""
         if len(following_error_windows) != len(node_ids):
             raise ValueError(f"{len(following_error_windows)} following error windows "
                              f"for {len(node_ids)} drives")
@@ -428,6 +431,11 @@ class DriveGroup:
             if drive.rpdo_layout != self.rpdo_layout or drive.tpdo_layout.dtype != self.tpdo_layout.dtype:
                 raise DriveError(drive.id, 'NOT CONFIGURED', "its EDS types the CSP objects differently "
                                  f"from drive {self.drives[0].id}'s")
+        self.outputs = OutputNodes(self.network, outputs, self.node_ids)
+        self.output_answers = OutputAnswers({o.node_id for o in outputs})
+        self._output_watchdog = (watchdog_configuration(
+            controller_node_id, HEARTBEAT_TIMEOUT_PERIODS * controller_heartbeat_period)[0]
+            if controller_node_id is not None else None)
         self._heartbeat: canopen.network.PeriodicMessageTask | None = None
         self._retry_until = 0.0
         self.send_retries = 0           # cyclic frames sent again after the bus refused them
@@ -497,6 +505,10 @@ class DriveGroup:
                 drive.wait_for_boot()
             for drive in self.drives:
                 drive.configure()
+            try:
+                self.outputs.configure(self._output_watchdog)
+            except OutputError as exc:
+                raise DriveError(exc.node_id, 'NOT CONFIGURED', exc.detail) from None
             return np.array([drive.position() for drive in self.drives], np.int32)
         except DriveError:
             self._each(Cia402Drive.enter_pre_operational, quiet=True)
@@ -527,10 +539,19 @@ class DriveGroup:
         return positions
 
     def bring_down(self) -> None:
-        """Every drive to SWITCH ON DISABLED, then NMT pre-operational, then its watchdog of the
-        controller released (the controller's heartbeat stops when it closes); the first error raised."""
+        """Every tool output off; every drive to SWITCH ON DISABLED, then NMT pre-operational,
+        then its watchdog of the controller released (the controller's heartbeat stops when
+        it closes); the first error raised, once all of it was tried."""
         self.faults.disarm()
+        outputs = None
+        try:
+            self.outputs.switch_off()
+        except OutputError as exc:
+            logger.error("%s", exc)
+            outputs = exc
         self._each(Cia402Drive.disable, Cia402Drive.enter_pre_operational, Cia402Drive.release_watchdog)
+        if outputs is not None:
+            raise DriveError(outputs.node_id, 'OUTPUTS ON', outputs.detail)
 
     def quick_stop(self) -> None:
         """Quick stop every drive by SDO (stop sending enabling RPDOs first)."""
@@ -601,6 +622,14 @@ class DriveGroup:
                 self.faults.on_emcy_code(emcy[cob], code, register)
             elif cob in heartbeat and msg.data:
                 self.faults.on_heartbeat(heartbeat[cob], msg.data[0] & 0x7F)
+            elif cob in self.output_answers.cob_ids:
+                self.output_answers.on_message(msg)
+
+    def send_outputs(self, writes: Sequence[can.Message]) -> None:
+        """A tool event's output writes (`outputs.event_writes`), each to be answered in time."""
+        for msg in writes:
+            self._send(msg)
+            self.output_answers.sent(msg, time.monotonic())
 
     def _send(self, msg: can.Message) -> None:
         try:
@@ -634,8 +663,8 @@ class DriveGroup:
         self.feedback.snapshot(received, statusword, position)
 
     def poll_faults(self, now: float) -> str | None:
-        """The first fault recorded (EMCY, heartbeat lost, NMT state), or None."""
-        return str(self.faults.first) if self.faults.poll(now) else None
+        """The first fault recorded (EMCY, heartbeat lost, NMT state, an output write), or None."""
+        return str(self.faults.first) if self.faults.poll(now) else self.output_answers.poll(now)
 
     def _each(self, *steps, quiet: bool = False) -> None:
         """Every step on every drive, whatever fails; then the first DriveError, unless quiet."""

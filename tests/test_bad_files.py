@@ -170,6 +170,26 @@ MACHINE_CASES = [
                                        "home:": "home: [0.0, 0.75, 0.75]\nhoming_order: [slider_a]"},
      "slider_a: {node_id", "drives.slider_a.homing",
      r"drive 2 cannot home: its EDS ipos-like.eds has no 0x607C:0, 0x6098:0, 0x6099:1, 0x6099:2, 0x609A:0"),
+    # tool outputs (issue 12)
+    ("an unknown output signal", {"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n  spindel: {node_id: 2, object: "
+                                           "'0x60FE:1', bit: 16}"},
+     "spindel", "outputs.spindel", r"unknown signal \(did you mean 'spindle'\?\): the signals are spindle, "),
+    ("a drive's outputs on a node that is no drive", {"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n  spindle: "
+                                                               "{node_id: 9, object: '0x60FE:1', bit: 16}"},
+     "spindle", "outputs.spindle.node_id", r"9 is no drive of the machine: 0x60FE:1 is a drive's digital outputs"),
+    ("the brake bit of a drive's outputs", {"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n  spindle: "
+                                                     "{node_id: 2, object: '0x60FE:1', bit: 0}"},
+     "spindle", "outputs.spindle.bit", r"must be >= 16, got 0"),
+    ("an I/O node on a drive's node id", {"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n  coolant_flood: "
+                                                   "{node_id: 3, object: '0x6200:1', bit: 0}"},
+     "coolant_flood", "outputs.coolant_flood.node_id", r"3 is the slider_b drive: a CiA 401 I/O node needs"),
+    ("an output bit wired twice", {"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n  coolant_flood: {node_id: 20, "
+                                            "object: '0x6200:1', bit: 2}\n  coolant_mist: {node_id: 20, "
+                                            "object: '0x6200:1', bit: 2}"},
+     "coolant_mist", "outputs.coolant_mist.bit", r"bit 2 of 0x6200:1 on node 20 is coolant_flood's already"),
+    ("an output object of another kind", {"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n  spindle: "
+                                                   "{node_id: 2, object: '0x6041:0', bit: 16}"},
+     "spindle", "outputs.spindle.object", r"0x6041:0: the outputs are 0x60FE:1 \(a drive's\) or 0x6200:1..254"),
     # the E-stop's ramp (issue 14)
     ("a negative quick stop deceleration", {"slider_a: {node_id": SLIDER_A + "quick_stop_deceleration: -5}"},
      "slider_a: {node_id", "drives.slider_a.quick_stop_deceleration", r"must be > 0 m/s\^2, got -5"),
@@ -313,3 +333,21 @@ def test_the_quick_stop_deceleration_is_the_joints_max_acceleration_unless_given
     assert [d.quick_stop_deceleration for d in machine.drives] == [5.0, 40.0, None]
     assert [quick_stop_counts(d) for d in machine.drives] == [500_000_000, 4_000_000_000, None]
     assert machine.quick_stop_time == max(1.0 / 5.0, 2.0 / 40.0, 2.0 / 20.0)
+
+
+def test_wired_outputs_hold_the_motion_for_their_settle_time_at_the_events_that_switch_them(job_files):
+    """M3 and M5 wait for the spindle to spin up and down, M8 and M9 for the coolant valve, a
+    new S (no output switched) and G4 for nothing more than the program says."""
+    from orthoglide.config.job import load_job
+    from orthoglide.drivers.outputs import DIGITAL_OUTPUTS
+    machine = machine_text(**{"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n"
+                                       "  spindle: {node_id: 2, object: '0x60FE:1', bit: 16, settle: 2.5}\n"
+                                       "  coolant_flood: {node_id: 20, object: '0x6200:1', bit: 0, settle: 0.5}"})
+    program = "G21 G90\nG0 X100 Y550\nS8000 M3\nG1 X130 F3000\nS9000\nM8\nG4 P1\nM9\nM5\nM30\n"
+    job = load_job(job_files("machine: machine.yaml\nstrategy: optimal\ngcode:\n  program: |\n"
+                             + "".join(f"    {line}\n" for line in program.splitlines()), machine))
+    assert [(o.output.signal, o.output.node_id, o.output.entry, o.output.bit, o.settle) for o in job.machine.outputs] \
+        == [("spindle", 2, DIGITAL_OUTPUTS, 16, 2.5), ("coolant_flood", 20, (0x6200, 1, 8), 0, 0.5)]
+    holds = {e.kind: e.hold for e in job.path.events}
+    assert holds["spindle_cw"] == 2.5 and holds["coolant_flood"] == 0.5 and holds["dwell"] == 1.0
+    assert holds["spindle_speed"] == 0.0 and holds["coolant_off"] == 0.5 and holds["spindle_stop"] == 2.5

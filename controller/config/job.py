@@ -12,7 +12,7 @@ from __future__ import annotations
 import difflib
 import os
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path as FilePath
 
 from orthoglide.config.limits import MAX_CYCLES, MAX_JOB_DURATION, MAX_STREAM_CYCLES
@@ -242,5 +242,7 @@ def load_job(path: str | FilePath, *, whole: bool = False) -> Job:
     placement = _placement(root)
     segments, events = _segments(root, limits, machine.motion.cycle_time, placement.scale, machine.motion.engage_z,
                                  whole)
+    events = tuple(replace(e, hold=e.hold + settle) if (settle := machine.settle_time(e.kind)) else e
+                   for e in events)               # the motion waits for the outputs the event switches
     root.done()
     return Job(str(path), machine, strategy, placement.path(Path(segments, events)), initial, objective, placement)

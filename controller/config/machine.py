@@ -6,6 +6,7 @@ always ordered (table, slider_a, slider_b), matching rho = (rho1, rho2, rho3).
 
 from __future__ import annotations
 
+import difflib
 import functools
 import math
 import os
@@ -23,6 +24,7 @@ from orthoglide.drivers import eds as edsfile
 from orthoglide.drivers import homing as drive_homing
 from orthoglide.drivers.drive import NMT_RESETS, DriveError, csp_layouts, watchdog_configuration
 from orthoglide.drivers.feedback import HEARTBEAT_TIMEOUT_PERIODS
+from orthoglide.drivers.outputs import DIGITAL_OUTPUTS, EVENT_SIGNALS, SIGNALS, Output, output_entry
 from orthoglide.drivers.scaling import ScalingError, to_counts
 from orthoglide.model.kinematics import Geometry, unit
 from orthoglide.model.path import Blend
@@ -95,6 +97,15 @@ class Drive:
 
 
 @dataclass(frozen=True)
+class ToolOutput:
+    """One tool signal wired to an output bit, and how long the motion holds after it changes
+    (a spindle's spin-up, a coolant valve's opening)."""
+
+    output: Output
+    settle: float = 0.0      # s
+
+
+@dataclass(frozen=True)
 class Bus:
     """Which CAN bus to use and how much of it the job may take."""
 
@@ -143,6 +154,12 @@ class Machine:
     motion: Motion
     home: np.ndarray | None = None   # (3,) m: where the machine rests between jobs, if known
     homing_order: tuple[str, ...] = ()   # the joints that need homing, in the order they home
+    outputs: tuple[ToolOutput, ...] = ()  # where the tool events go; none: they are logged only
+
+    def settle_time(self, kind: str) -> float:
+        """s the motion holds after a tool event of `kind` for the outputs it switches."""
+        signals = {signal for signal, _ in EVENT_SIGNALS.get(kind, ())}
+        return max((o.settle for o in self.outputs if o.output.signal in signals), default=0.0)
 
     @property
     def lower(self) -> np.ndarray:
@@ -509,7 +526,7 @@ def load_machine(path: str | Path) -> Machine:
     joints = _joints(root)
     drives = _drives(root, joints)
     machine = Machine(str(path), _geometry(root), joints, drives, _bus(root, drives), _motion(root),
-                      _home(root, joints), _homing_order(root, drives))
+                      _home(root, joints), _homing_order(root, drives), _outputs(root, drives))
     _check_encoding(root, machine)
     root.done()
     return machine
@@ -544,6 +561,50 @@ def _check_encoding(root: Section, machine: Machine) -> None:
                                 f"motion.path_tolerance ({tolerance:g} m) must span at least "
                                 f"{COUNTS_PER_PATH_TOLERANCE} counts, so counts_per_meter must be >= "
                                 f"{COUNTS_PER_PATH_TOLERANCE / tolerance:g}")
+
+
+def _outputs(root: Section, drives: tuple[Drive, ...]) -> tuple[ToolOutput, ...]:
+    """`outputs: {spindle: {node_id, object, bit, settle}, ...}`: each signal a bit of a drive's
+    digital outputs (0x60FE:1, bits 16..31, the physical outputs; bit 0 is the brake) or of a
+    CiA 401 node's output block (0x6200:n, bits 0..7), no bit wired twice."""
+    if "outputs" not in root:
+        return ()
+    section = root.section("outputs")
+    by_node = {d.node_id: d for d in drives}
+    result, wired = [], {}
+    for signal in section.data:
+        if signal not in SIGNALS:
+            close = difflib.get_close_matches(str(signal), SIGNALS, n=1)
+            raise section.error(str(signal), "unknown signal" + (f" (did you mean '{close[0]}'?)" if close else "")
+                                + f": the signals are {', '.join(SIGNALS)}")
+        o = section.section(signal)
+        node_id = o.integer("node_id", min=1, max=127)
+        name = o.string("object")
+        try:
+            entry = output_entry(name)
+        except ValueError as exc:
+            raise o.error("object", str(exc)) from None
+        drive = by_node.get(node_id)
+        if entry == DIGITAL_OUTPUTS:
+            if drive is None:
+                raise o.error("node_id", f"{node_id} is no drive of the machine: 0x60FE:1 is a drive's digital "
+                                         "outputs (a CiA 401 node's are 0x6200:n)")
+            if not edsfile.has(_object_dictionary(*_version(drive.eds)), DIGITAL_OUTPUTS):
+                raise o.error("object", f"drive {node_id}'s EDS {Path(drive.eds).name} has no digital outputs (0x60FE:1)")
+            bit = o.integer("bit", min=16, max=31)
+        else:
+            if drive is not None:
+                raise o.error("node_id", f"{node_id} is the {drive.name} drive: a CiA 401 I/O node needs a node id "
+                                         "of its own (a drive's outputs are 0x60FE:1)")
+            bit = o.integer("bit", min=0, max=7)
+        if (node_id, entry, bit) in wired:
+            raise o.error("bit", f"bit {bit} of {name} on node {node_id} is {wired[node_id, entry, bit]}'s already")
+        wired[node_id, entry, bit] = signal
+        result.append(ToolOutput(Output(str(signal), node_id, entry, bit), o.number("settle", 0.0, min=0.0, max=60.0,
+                                                                                    unit="s")))
+        o.done()
+    section.done()
+    return tuple(result)
 
 
 def _home(root: Section, joints: tuple[Joint, ...]) -> np.ndarray | None:

@@ -78,7 +78,8 @@ def drive_group(machine: Machine, bus: can.BusABC, watchdog: bool = True) -> Dri
                       eds=[d.eds for d in machine.drives], nmt_reset=machine.bus.nmt_reset,
                       controller_node_id=machine.bus.controller_node_id if watchdog else None,
                       controller_heartbeat_period=machine.bus.controller_heartbeat_period,
-                      quick_stop_decelerations=[quick_stop_counts(d) for d in machine.drives])
+                      quick_stop_decelerations=[quick_stop_counts(d) for d in machine.drives],
+                      outputs=[o.output for o in machine.outputs])
 
 
 def not_referenced(machine: Machine, group: DriveGroup) -> list[str]:
