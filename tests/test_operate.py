@@ -7,7 +7,8 @@ import pytest
 
 from orthoglide.config.job import load_job
 from orthoglide.run.checks import check_job
-from orthoglide.servo.operate import COMMAND, Code, Operator, State, send_command
+from orthoglide.servo.operate import (COMMAND, PAUSE_OF_EVENT, Code, Operator, Pause, State, pause_table, pause_words,
+                                     send_command)
 from orthoglide.servo.shared import Slot
 from orthoglide.stream.rate import PathTime, Rate, unit_ramp, validate_sent
 
@@ -98,3 +99,76 @@ def test_a_command_from_another_process_reaches_the_servo(prepared, slot):
     process.join(30)
     assert process.exitcode == 0
     assert operator.poll() and operator.override == 0.25 and operator.rate.target == 0.25
+
+
+def _operator(prepared, slot):
+    machine, _, _, limits = prepared
+    return Operator(Rate(unit_ramp(limits, machine.motion.cycle_time), limits.ceiling), slot)
+
+
+def test_a_pause_keeps_the_rate_and_resume_leaves_at_it_without_a_ramp(prepared, slot):
+    operator = _operator(prepared, slot)
+    operator.act(Code.OVERRIDE, 0.5)
+    while operator.rate.ramping:
+        operator.step()
+    operator.paused(Pause.TOOL_CHANGE, 2.0)
+    assert operator.state == State.PAUSED and operator.pause == Pause.TOOL_CHANGE and operator.tool == 2.0
+    assert all(operator.step() == 0.0 for _ in range(50))          # path time stands still
+    operator.act(Code.HOLD, 0.0)                                     # at rest already: nothing changes
+    assert operator.state == State.PAUSED
+    operator.act(Code.RESUME, 0.0)
+    assert operator.state == State.RUNNING and operator.pause == Pause.NONE
+    assert operator.step() == 0.5                                    # at once: the stream stands still there
+
+
+def test_an_override_given_while_paused_ramps_from_the_pause_on_resume(prepared, slot):
+    operator = _operator(prepared, slot)
+    operator.paused(Pause.PROGRAM, float("nan"))
+    operator.act(Code.OVERRIDE, 0.5)
+    assert operator.step() == 0.0 and operator.state == State.PAUSED
+    operator.act(Code.RESUME, 0.0)
+    assert operator.state == State.RESUMING
+    rates = [operator.step() for _ in range(len(operator.rate.shape))]
+    assert rates[0] < 1.0 and rates[-1] == 0.5 and operator.state == State.RUNNING
+    assert np.all(np.diff(rates) <= 0)
+
+
+def test_a_hold_ramping_when_the_pause_comes_ends_there_and_resume_ramps_up(prepared, slot):
+    operator = _operator(prepared, slot)
+    operator.act(Code.HOLD, 0.0)
+    operator.step()
+    operator.paused(Pause.PROGRAM, float("nan"))
+    assert operator.state == State.PAUSED and operator.rate.value == 0.0 and not operator.rate.ramping
+    operator.act(Code.RESUME, 0.0)
+    assert operator.state == State.RESUMING and 0.0 < operator.step() < 1.0
+
+
+@pytest.mark.parametrize("command,ended", [(Code.STOP, State.STOPPED), (Code.ESTOP, State.ESTOP)])
+def test_stop_and_estop_while_paused_act_as_while_held(prepared, slot, command, ended):
+    operator = _operator(prepared, slot)
+    operator.paused(Pause.PROGRAM, float("nan"))
+    operator.act(command, 0.0)
+    if command == Code.STOP:                                       # (after an E-stop the loop takes no rate)
+        assert operator.step() == 0.0                              # no ramp: at rest on the pause
+    assert operator.state == ended
+    operator.act(Code.RESUME, 0.0)
+    assert operator.state == ended
+
+
+def test_a_stop_ramping_when_the_pause_comes_ends_the_job_there(prepared, slot):
+    operator = _operator(prepared, slot)
+    operator.act(Code.STOP, 0.0)
+    operator.step()
+    operator.paused(Pause.PROGRAM, float("nan"))
+    assert operator.step() == 0.0 and operator.state == State.STOPPED
+
+
+def test_the_pause_table_has_m0_and_m6_always_and_m1_only_with_optional_stop():
+    from orthoglide.model.path import PAUSE_KINDS, ToolEvent
+    events = ((10, ToolEvent(1, "pause")), (20, ToolEvent(2, "spindle_cw", 1000.0)),
+              (30, ToolEvent(3, "optional_pause")), (40, ToolEvent(4, "tool_change", 2.0)),
+              (99, ToolEvent(5, "pause")))                      # on the last row: the job ends there
+    assert set(PAUSE_OF_EVENT) == set(PAUSE_KINDS)
+    off, on = (pause_table(5, events, 105, optional) for optional in (False, True))
+    assert off["row"].tolist() == [15, 45] and on["row"].tolist() == [15, 35, 45]
+    assert [pause_words(p["pause"], p["tool"]) for p in on] == ["M0", "M1", "tool change T2"]

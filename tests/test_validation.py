@@ -190,3 +190,45 @@ def test_the_path_starts_exactly_at_the_plans_first_pose_and_follows_it_from_the
     np.testing.assert_allclose(stream.position[first:first + 5], plan.rho[:5], atol=2e-7)
     assert np.abs(plan.rho[5] - plan.rho[0]).max() > 5e-7
     np.testing.assert_array_equal(stream.velocity[first], 0.0)
+
+
+def _held(position, row, copies):
+    return np.concatenate([position[:row + 1], np.repeat(position[row:row + 1], copies, axis=0), position[row + 1:]])
+
+
+def test_a_pause_sent_twice_and_three_times_bounds_every_longer_pause_brute_force():
+    from orthoglide.model.differences import differences
+    rng = np.random.default_rng(14)
+    for _ in range(200):
+        position = rng.normal(size=(12, 1)).cumsum(axis=0)
+        row = int(rng.integers(3, 9))
+        checked = {order: set() for order in (1, 2, 3)}
+        for copies in (0, 1, 2):                      # the stream itself, and what the validation checks
+            for order in checked:
+                checked[order] |= set(np.round(differences(_held(position, row, copies), 1.0, order)[:, 0], 12))
+        for copies in range(3, 12):
+            for order in checked:
+                seen = set(np.round(differences(_held(position, row, copies), 1.0, order)[:, 0], 12))
+                assert seen <= checked[order] | {0.0}, (copies, order)
+
+
+def test_a_pause_where_the_stream_moves_is_refused_also_across_a_seam(job, stream):
+    from orthoglide.stream.validate import StreamValidator
+    plan = stream.plan
+    row = 4000
+    for split in (len(stream.position), row + 1, row - 1, row + 3):
+        validator = StreamValidator(job.machine, stream.cycle_time, plan.assembly, pauses=[row])
+        path = stream.path_start
+        with pytest.raises(sp.SetpointError, match=rf"cycle {row}\).*the pause at cycle {row}: encoded "
+                                                   "(acceleration|jerk)"):
+            validator.add(stream.position[:split], plan.xy[:max(0, split - path)])
+            validator.add(stream.position[split:], plan.xy[max(0, split - path):])
+            validator.close()
+
+
+def test_a_pause_on_the_resting_end_of_the_stream_passes(job, stream):
+    from orthoglide.stream.validate import StreamValidator
+    last = len(stream.position) - 1
+    validator = StreamValidator(job.machine, stream.cycle_time, stream.plan.assembly, pauses=[last - 1, last])
+    validator.add(stream.position, stream.plan.xy)
+    validator.close()

@@ -211,7 +211,7 @@ def cmd_run(args) -> int:
     print(f"{args.job}: {interface} bus '{channel}', log in {log_dir}", file=sys.stderr)
     try:
         result = run_job(job, interface=interface, channel=channel, log_dir=log_dir, progress=progress,
-                         realtime=not args.no_realtime)
+                         realtime=not args.no_realtime, optional_stop=args.optional_stop)
     finally:
         if tty:
             print(file=sys.stderr)
@@ -643,6 +643,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--log", help="run log directory (default runs/DATE-TIME, made unique)")
     run.add_argument("--overwrite", action="store_true", help="replace the run log already in --log")
     run.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO and locked memory")
+    run.add_argument("--optional-stop", action="store_true",
+                     help="pause at M1 as at M0 (as the job's optional_stop: true)")
     run.set_defaults(run=cmd_run)
 
     sim = commands.add_parser("sim-drives", help="simulated CiA 402 drives on a bus, until Ctrl-C")

@@ -51,6 +51,7 @@ class Job:
     initial_table_position: float | None
     objective: Objective = Objective()
     placement: Placement = Placement()      # already applied to `path`; kept to write the job back
+    optional_stop: bool = False             # M1 pauses the job (as M0) when on; `run --optional-stop` too
 
     @property
     def path_limits(self) -> PathLimits:
@@ -242,5 +243,7 @@ def load_job(path: str | FilePath, *, whole: bool = False) -> Job:
     placement = _placement(root)
     segments, events = _segments(root, limits, machine.motion.cycle_time, placement.scale, machine.motion.engage_z,
                                  whole)
+    optional_stop = root.boolean("optional_stop", False)
     root.done()
-    return Job(str(path), machine, strategy, placement.path(Path(segments, events)), initial, objective, placement)
+    return Job(str(path), machine, strategy, placement.path(Path(segments, events)), initial, objective, placement,
+               optional_stop)

@@ -125,6 +125,8 @@ EVENT_KINDS = {
     "dwell": "dwell: hold still for `hold` s (G4)", "pause": "program pause (M0)",
     "optional_pause": "optional pause (M1)", "tool_change": "tool change to T`value` (M6): a pause",
 }
+#: the events at which the job pauses until the operator resumes (M1 only with optional stop on)
+PAUSE_KINDS = ("pause", "optional_pause", "tool_change")
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orthoglide.servo.operate import STATUS, Code, State, send_command
+from orthoglide.servo.operate import STATUS, Code, State, pause_words, send_command
 from orthoglide.servo.shared import Slot
 
 log = logging.getLogger(__name__)
@@ -118,7 +118,7 @@ def slot_status(status: Slot) -> StatusSource:
         return {"state": State(int(record["state"])).name.lower(), "cycle": int(record["cycle"]),
                 "tau": float(record["tau"]), "rate": float(record["rate"]),
                 "override": 100.0 * float(record["override"]), "echo": int(record["echo"]),
-                "heartbeat": int(record["heartbeat"])}
+                "heartbeat": int(record["heartbeat"]), "pause": pause_words(record["pause"], record["tool"])}
 
     return read
 

@@ -1,6 +1,6 @@
 """Single keys in the terminal of `orthoglide run`, as the operator's commands.
 
-    space   hold, or resume when held (or holding)
+    space   hold, or resume when held (or holding) or paused
     + -     override up or down by 10 % (of 100 %), within 0 .. the job's ceiling (= is +)
     Esc q   stop: hold on the path, then the drives are disabled
 
@@ -32,7 +32,7 @@ ESCAPE_WAIT = 0.05
 #: What + and - change the override by (percent).
 OVERRIDE_STEP = 10.0
 
-_HELD = ("holding", "held")
+_HELD = ("holding", "held", "paused")
 
 
 class Keys:

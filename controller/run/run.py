@@ -26,7 +26,7 @@ import logging
 import signal
 import threading
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -43,7 +43,7 @@ from orthoglide.run.producer import Producer, ProducerError
 from orthoglide.run.control import CommandQueue, ControlError, ControlServer, slot_status
 from orthoglide.run.keys import Keys
 from orthoglide.servo.feed import SETPOINT
-from orthoglide.servo.operate import COMMAND, STATUS, Code
+from orthoglide.servo.operate import COMMAND, PAUSE, STATUS, Code, pause_table, pause_words
 from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome
 from orthoglide.servo.process import (ServoProcess, ServoSpec, ServoThread, drive_group,
                                       open_bus, stop_all)
@@ -99,11 +99,13 @@ def home_counts_of(machine: Machine, pose: np.ndarray | None = None) -> list[int
 
 
 def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, progress: Progress | None = None,
-            realtime: bool = True, simulated: SimulatedDrives | None = None, keys: int | None = None) -> RunResult:
+            realtime: bool = True, simulated: SimulatedDrives | None = None, keys: int | None = None,
+            optional_stop: bool = False) -> RunResult:
     """Run the job; `RunRefused` before anything moves, `RunFailed` on a fault.
 
     Step 1 here, steps 2 to 5 in `run_stream`, with the job's stream checked again from
-    where the drives are and regenerated chunk by chunk by the `Producer`.
+    where the drives are and regenerated chunk by chunk by the `Producer`. The job pauses
+    at its M0 and M6, and at its M1 if `optional_stop` or the job's `optional_stop`.
     """
     machine = job.machine
     report = check_job(job, machine.home)                         # 1: before any bus is opened
@@ -115,10 +117,12 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         if not again.ok:
             raise RunRefused("; ".join(again.problems))
         check = again.check
+        pauses = pause_table(check.path_start, check.events, check.cycles, optional_stop or job.optional_stop)
         facts = {"tool_events": _tool_events(check), "path_start_cycle": check.path_start,   # logged only: no
-                 "stream_cycles": check.cycles, "time_scale": check.time_scale}               # outputs are wired yet
+                 "stream_cycles": check.cycles, "time_scale": check.time_scale,               # outputs are wired yet
+                 "pauses": [{"row": int(p["row"]), "reason": pause_words(p["pause"], p["tool"])} for p in pauses]}
         return Prepared(check.first_targets, Producer.of_job(ring, job, pose, check, write, stop), again.rate,
-                        facts, check=check)
+                        facts, check=check, pauses=pauses)
 
     start = machine.home if machine.home is not None else report.check.first_pose
     return run_stream(machine, prepare, interface=interface, channel=channel, log_dir=log_dir,
@@ -136,6 +140,7 @@ class Prepared:
     facts: dict                        # for the run's summary
     check: StreamCheck | None = None
     stream: sp.Setpoints | None = None
+    pauses: np.ndarray = field(default_factory=lambda: np.zeros(0, PAUSE))   # where the loop waits for resume
 
 
 #: From the drives' actual pose (m), the ring to fill, where the rows are recorded and how
@@ -223,7 +228,7 @@ def run_stream(machine: Machine, prepare: Prepare, *, interface: str, channel: s
             summary.update(reason=f"refused from the drives' positions: {exc}")
             servo.conn.send(("refuse",))
             raise RunRefused(f"from the drives' positions: {exc}") from None
-        servo.conn.send(("go", prepared.producer.total, prepared.rate))   # 4: the servo enables and streams
+        servo.conn.send(("go", prepared.producer.total, prepared.rate, prepared.pauses))   # 4: enable and stream
         with _signals(requests), _reporting(progress, shared.records, prepared.producer.total, machine), \
                 _operating(log_dir, requests, shared, prepared.rate.ceiling, keys):
             kind, *said = _receive(servo, requests)
@@ -238,6 +243,10 @@ def run_stream(machine: Machine, prepare: Prepare, *, interface: str, channel: s
                        servo={"process": isinstance(servo, ServoProcess), "cpu_s": cpu,
                               "cpu_per_cycle_us": cpu / max(result.cycles, 1) * 1e6,
                               "cores": cpu / max(result.cycles * cycle, 1e-9)})
+        for pause, taken in zip(summary.get("pauses", ()), result.paused_at):
+            pause["paused_at_cycle"] = int(taken) if taken >= 0 else None
+            if taken >= 0:
+                log.info("paused at cycle %d (stream row %d): %s", taken, pause["row"], pause["reason"])
     if result.outcome is Outcome.FAULT:
         raise RunFailed(result.reason)
     return RunResult(result, prepared.check, log_dir, requests.signal, prepared.stream)

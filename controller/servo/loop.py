@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -39,7 +40,7 @@ import numpy as np
 from orthoglide.drivers import cia402
 from orthoglide.servo.clock import CycleClock, CycleStats
 from orthoglide.servo.feed import SetpointFeed
-from orthoglide.servo.operate import STATUS, Code, Operator, State
+from orthoglide.servo.operate import PAUSE, STATUS, Code, Operator, State
 from orthoglide.servo.shared import Slot
 from orthoglide.servo.state import (ACTUAL, FOLLOWING_ERROR, GRID, LATENESS, RATE, SENT, STATE, STATUSWORD, TAU,
                                     CycleRecords)
@@ -64,6 +65,7 @@ class LoopResult:
     stop_cycle: int | None    # the cycle at which a stop or fault was acted on
     worst_following_error: np.ndarray   # (3,) m
     timing: CycleStats
+    paused_at: np.ndarray | None = None  # the cycle at which each of the job's pauses was taken (-1: not reached)
 
 
 class StopRequest:
@@ -130,16 +132,23 @@ class ServoLoop:
     def __init__(self, drives, feed: SetpointFeed, cycle_time: float, checks: AxisChecks,
                  records: CycleRecords, stop: StopRequest,
                  stop_from: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
-                 operator: Operator, status: Slot | None = None, counts_per_row: np.ndarray | None = None):
+                 operator: Operator, status: Slot | None = None, counts_per_row: np.ndarray | None = None,
+                 pauses: np.ndarray | None = None):
         """stop_from(targets, velocity, acceleration): the joint-space stop's targets (counts) from a
         state; counts_per_row: (axes,) counts per row of the stream per m/s (cycle x counts/m x sign),
-        what the interpolation between rows needs."""
+        what the interpolation between rows needs; pauses: the program's pauses (`operate.PAUSE`, in
+        order of their rows), where path time stops until the operator resumes."""
         self.drives, self.feed, self.cycle_time, self.checks = drives, feed, cycle_time, checks
         self.records, self.stop, self.stop_from = records, stop, stop_from
         self.operator, self.status = operator, status
         self.counts_per_row = (np.asarray(counts_per_row, float) if counts_per_row is not None
                                else cycle_time * checks.counts_per_meter)
         self._worst = np.zeros(len(drives.node_ids))     # (axes,) m, so far
+        pauses = np.zeros(0, PAUSE) if pauses is None else pauses
+        # the rows with a sentinel past every row, so that the next pause is always one index away
+        self.pause_rows = np.append(pauses["row"], math.inf)
+        self.pause_kinds, self.pause_tools = pauses["pause"].copy(), pauses["tool"].copy()
+        self.paused_at = np.full(len(pauses), -1, np.int64)
         self._clock: CycleClock | None = None
 
     def run(self) -> LoopResult:
@@ -163,7 +172,7 @@ class ServoLoop:
             except Exception as exc:                   # the faulty drive may not answer
                 log.error("quick stop: %s", exc)
         stats = self._clock.stats() if self._clock is not None else CycleClock(self.cycle_time, capacity=1).stats()
-        return LoopResult(outcome, reason, self.records.done, stop_cycle, worst.copy(), stats)
+        return LoopResult(outcome, reason, self.records.done, stop_cycle, worst.copy(), stats, self.paused_at.copy())
 
     def _run(self) -> tuple[Outcome, str, int | None, np.ndarray]:
         drives, checks = self.drives, self.checks
@@ -204,6 +213,10 @@ class ServoLoop:
         value = np.zeros(axes_count)
         target = np.zeros(axes_count, np.int64)
         end = float(total - 1)
+        pause_rows, pause_kinds, pause_tools, paused_at = self.pause_rows, self.pause_kinds, self.pause_tools, self.paused_at
+        pause = 0                          # the next pause, its row, and how far path time may go before it
+        pause_at = float(pause_rows[0])
+        limit = min(pause_at, end)
         tau, rate = 0.0, 1.0     # path time (rows of the stream) and its rate this cycle
         base = 0                 # release of row 0 of the joint-space stop
         estop_at = None          # release at which the E-stop went out
@@ -299,7 +312,13 @@ class ServoLoop:
                         at_rest += 1
                         if at_rest > HOLD_CYCLES:
                             break
-                    tau = min(tau + rate, end) if rate else tau
+                    tau = min(tau + rate, limit) if rate else tau
+                    if at == pause_at:                                   # on a pause's row: wait there
+                        operator.paused(int(pause_kinds[pause]), float(pause_tools[pause]))
+                        paused_at[pause] = i
+                        pause += 1
+                        pause_at = float(pause_rows[pause])
+                        limit = min(pause_at, end)
             drives.send_targets(target, controlword, grid)
             sent[i & (history - 1)] = target
             # -- what the drives said about the cycles before ------------------------------
@@ -354,6 +373,8 @@ class ServoLoop:
                 status_record["tau"] = tau
                 status_record["rate"] = rate
                 status_record["override"] = operator.override
+                status_record["pause"] = operator.pause
+                status_record["tool"] = operator.tool
                 status_slot.end()
             if fault is not None:
                 return Outcome.FAULT, fault, i, worst

@@ -10,14 +10,24 @@ stop holds on the path and then ends the job, estop ends it at once with the dri
 quick stop (the loop sends it) and nothing resumes after it. `Operator.step` gives the
 cycle's rate and moves the state on when a ramp ends. The state, the last command
 number taken (`echo`), tau and the rate go into the status slot (`STATUS`).
+
+A program pause (M0, M1 with optional stop on, T M6) is a row of the stream (`pauses`,
+from the first pass, validated with that row sent again: `stream.validate`). The loop
+stops advancing path time on it and calls `Operator.pause`: the state is `PAUSED`, with
+the reason in the status, the drives enabled, the rate kept as it was (no ramp: the
+stream stands still there, so leaving it at the same rate is the validated stream);
+`resume` continues (ramping to a new override if one was given meanwhile), stop and
+estop act as when held. A hold being ramped when the pause comes ends there.
 """
 
 from __future__ import annotations
 
 import enum
+import math
 
 import numpy as np
 
+from orthoglide.model.path import PAUSE_KINDS
 from orthoglide.servo.shared import Slot
 from orthoglide.stream.rate import Rate
 
@@ -30,6 +40,22 @@ class State(enum.IntEnum):
     STOPPING = 4      # holding on the path, then the job ends
     STOPPED = 5
     ESTOP = 6         # quick stop sent to every drive; the job cannot resume
+    PAUSED = 7        # at rest on a pause of the program (M0, M1, M6), drives enabled, waiting for resume
+
+
+class Pause(enum.IntEnum):
+    """Why the job is paused."""
+
+    NONE = 0
+    PROGRAM = 1       # M0
+    OPTIONAL = 2      # M1, with optional stop on
+    TOOL_CHANGE = 3   # M6, to the tool of the last T
+
+
+#: by the tool event's kind (`model.path.PAUSE_KINDS`, the rows `stream.validate` checks)
+PAUSE_OF_EVENT = dict(zip(PAUSE_KINDS, (Pause.PROGRAM, Pause.OPTIONAL, Pause.TOOL_CHANGE)))
+#: the loop's table of pauses: the stream row it stops on, why, and the tool (M6; NaN otherwise)
+PAUSE = np.dtype([("row", "<f8"), ("pause", "u1"), ("tool", "<f8")])
 
 
 class Code(enum.IntEnum):
@@ -44,7 +70,7 @@ class Code(enum.IntEnum):
 REASON_BYTES = 200
 COMMAND = np.dtype([("code", "u1"), ("value", "<f8"), ("signal", "<i4"), ("reason", f"S{REASON_BYTES}")])
 STATUS = np.dtype([("heartbeat", "<u8"), ("echo", "<u8"), ("cycle", "<i8"), ("state", "u1"),
-                   ("tau", "<f8"), ("rate", "<f8"), ("override", "<f8")])
+                   ("tau", "<f8"), ("rate", "<f8"), ("override", "<f8"), ("pause", "u1"), ("tool", "<f8")])
 
 _ENDED = (State.STOPPED, State.ESTOP)
 
@@ -61,6 +87,8 @@ class Operator:
         self.reason = ""                            # why the job stops, in words
         self.signal: int | None = None              # the signal that asked for the stop, if one did
         self.aborted: str | None = None             # an abort: the loop stops at once, as on a fault
+        self.pause = Pause.NONE                      # while PAUSED: why, and the tool of a tool change
+        self.tool = math.nan
         self._record = np.zeros((), COMMAND)
 
     def poll(self) -> bool:
@@ -89,22 +117,45 @@ class Operator:
         elif state == State.STOPPING:
             return                                  # a stop is final; only an estop overrides it
         elif code == Code.STOP:
-            self.rate.command(0.0)
+            if state == State.PAUSED:
+                self.rate.rest()                    # at rest already, as when held
+                self.pause = Pause.NONE
+            else:
+                self.rate.command(0.0)
             self.state = State.STOPPING
             self.reason, self.signal = reason or "stopped on request", signum
-        elif code == Code.HOLD:
+        elif code == Code.HOLD and state != State.PAUSED:
             self.rate.command(0.0)
             self.state = State.HOLDING
         elif code == Code.RESUME and state in (State.HOLDING, State.HELD):
             self.rate.command(self.override)
             self.state = State.RESUMING
+        elif code == Code.RESUME and state == State.PAUSED:
+            self.rate.command(self.override)
+            self.state = State.RESUMING if self.rate.ramping else State.RUNNING
+            self.pause = Pause.NONE
         elif code == Code.OVERRIDE:
             self.override = min(max(value, 0.0), self.rate.ceiling)
             if state in (State.RUNNING, State.RESUMING):
                 self.rate.command(self.override)
 
+    def paused(self, pause: int, tool: float) -> None:
+        """The loop stopped on a pause's row (the stream stands still there): wait for resume. A hold
+        being ramped ends there; a stop being ramped ends the job there."""
+        state = self.state
+        if state == State.STOPPING:
+            self.rate.rest()
+            return
+        if state in (State.RUNNING, State.RESUMING, State.HOLDING, State.HELD):
+            if state in (State.HOLDING, State.HELD):
+                self.rate.rest()
+            self.state = State.PAUSED
+            self.pause, self.tool = Pause(pause), tool
+
     def step(self) -> float:
-        """This cycle's rate; the state moves on when a ramp has ended."""
+        """This cycle's rate (0 while paused, the ramp where it was); the state moves on when a ramp has ended."""
+        if self.state == State.PAUSED:
+            return 0.0
         r = self.rate.step()
         if not self.rate.ramping:
             if self.state == State.HOLDING and r == 0.0:
@@ -114,6 +165,23 @@ class Operator:
             elif self.state == State.RESUMING:
                 self.state = State.RUNNING
         return r
+
+
+def pause_words(pause: int, tool: float) -> str:
+    """A pause's reason as the status shows it: M0, M1, tool change T2."""
+    pause = Pause(pause)
+    if pause == Pause.TOOL_CHANGE:
+        return "tool change" + ("" if math.isnan(tool) else f" T{tool:g}")
+    return {Pause.PROGRAM: "M0", Pause.OPTIONAL: "M1", Pause.NONE: ""}[pause]
+
+
+def pause_table(path_start: int, events, cycles: int, optional_stop: bool) -> np.ndarray:
+    """The loop's pauses (`PAUSE` rows, in order) from the first pass's tool events: M0 and M6
+    always, M1 if `optional_stop`; none on the stream's last row, where the job ends at rest."""
+    table = [(path_start + sample, PAUSE_OF_EVENT[event.kind], math.nan if event.value is None else event.value)
+             for sample, event in events if event.kind in PAUSE_OF_EVENT
+             and path_start + sample < cycles - 1 and (event.kind != "optional_pause" or optional_stop)]
+    return np.array(table, PAUSE)
 
 
 def send_command(slot: Slot, code: Code, value: float = 0.0, reason: str = "", signum: int | None = None) -> int:

@@ -135,7 +135,7 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
             if verdict[0] != "go":
                 group.bring_down()
                 return
-            total, rate = verdict[1:]            # setpoint rows of the validated job, what its rate may do
+            total, rate, pauses = verdict[1:]    # setpoint rows of the validated job, what its rate may do, its pauses
             try:
                 group.enable(counts)
             except DriveError as exc:
@@ -145,7 +145,7 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
             operator = Operator(Rate(unit_ramp(rate, cycle), rate.ceiling), commands)
             per_row = cycle * np.array([d.counts_per_meter * d.sign for d in machine.drives])
             loop = ServoLoop(group, SetpointFeed(ring, total), cycle, spec.checks, records, stop,
-                             lambda *state: stop_targets(machine, *state), operator, status, per_row)
+                             lambda *state: stop_targets(machine, *state), operator, status, per_row, pauses)
             with _realtime(spec.realtime):
                 cpu = time.process_time()
                 result = loop.run()                              # a fault inside is its result

@@ -26,7 +26,7 @@ from orthoglide.plan import redundancy
 from orthoglide.plan.planner import Plan, Schedule, plan_rows
 from orthoglide.stream.rate import reserved
 from orthoglide.stream.setpoints import Setpoints, Tracker, approach
-from orthoglide.stream.validate import StreamValidator
+from orthoglide.stream.validate import StreamValidator, pause_rows
 
 CHUNK_SECONDS = 10.0          # s of path per chunk
 BEFORE, AFTER = 3, 2          # plan rows sampled beyond a chunk: the jerk's differences, the waypoints' rates
@@ -109,6 +109,7 @@ class StreamBuilder:
         self.generator = reserved(self.machine)      # made within these limits, validated within the machine's
         self.start_pose = None if start_pose is None else np.asarray(start_pose, dtype=float)
         self.tracker = Tracker(self.generator, schedule.count)
+        self.events, self.count = schedule.events, schedule.count
         self.validator: StreamValidator | None = None
         self.path_start = 0
         self.index = 0
@@ -121,14 +122,17 @@ class StreamBuilder:
         """The chunk of those rows (the approach before the first), validated; `SetpointError`."""
         rows = window.rows()
         if window.first == 0:
-            self.validator = StreamValidator(self.machine, self.machine.motion.cycle_time, window.plan.assembly)
             start = self.start_pose
             if start is not None and np.max(np.abs(start - rows.rho[0])) > 1e-12:
                 ap, av, aa = approach(self.generator, start, rows.rho[0])
                 p, v, a = (np.concatenate([x[:-1], y]) for x, y in ((ap, p), (av, v), (aa, a)))
                 self.path_start = len(ap) - 1
+            self.validator = StreamValidator(self.machine, self.machine.motion.cycle_time, window.plan.assembly,
+                                             pause_rows(self.path_start, self.events))
         first = self.validator.cycles
         targets = self.validator.add(p, rows.xy)
+        if window.stop == self.count:
+            self.validator.close()
         chunk = Chunk(self.index, first, targets, p, v, a, self.path_start, window, digest(targets))
         self.index += 1
         return chunk

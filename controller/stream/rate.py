@@ -170,6 +170,12 @@ class Rate:
         if value != self.value:
             self._from, self._to, self._k = self.value, value, 0
 
+    def rest(self) -> None:
+        """The rate 0 at once, without a ramp: only where the stream itself stands still (a pause's row)."""
+        self.value = self._from = self._to = 0.0
+        self._k = self.last
+        self._pending = None
+
     @property
     def ramping(self) -> bool:
         return self._k < self.last or self._pending is not None

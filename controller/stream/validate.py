@@ -5,6 +5,13 @@ encoded to counts and decoded back (`orthoglide.drivers.scaling`), so that a coa
 overflowing scale, or a rounding that leaves the travel, is refused here and not met on
 the bus. Rates are judged by `orthoglide.model.differences`, the estimator the planner
 and the setpoint stage use too.
+
+A pause (M0, M1 with optional stop, M6) stops the servo loop on a row of the stream,
+which it then sends again until the operator resumes. That is part of what is
+validated: at each pause row the stream is checked with the row sent twice and three
+times. A row sent more often adds only differences of equal rows (zeros) to those of
+three times (the highest difference spans four rows), so the two cases prove every
+length of pause.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from orthoglide.config.machine import Machine
 from orthoglide.drivers.scaling import ScalingError, to_counts, to_meters
 from orthoglide.model import kinematics as kin
 from orthoglide.model.differences import ORDERS, UNITS, differences
+from orthoglide.model.path import PAUSE_KINDS
 from orthoglide.stream.setpoints import SetpointError, Setpoints
 
 LIMIT_SLACK = 1e-9            # relative slack on limits for floating-point noise
@@ -75,9 +83,14 @@ class StreamValidator:
     """
 
     TAIL = 3                         # rows carried across a seam: the jerk's differences
+    PAUSE_COPIES = (1, 2)            # a pause sends its row again this often: every other length follows
 
-    def __init__(self, machine: Machine, cycle_time: float, assembly: int):
+    def __init__(self, machine: Machine, cycle_time: float, assembly: int, pauses=()):
+        """pauses: the stream's rows at which the servo loop may stand still (`pause_rows`)."""
         self.machine, self.dt, self.assembly = machine, cycle_time, assembly
+        self.pauses = sorted(int(p) for p in pauses)
+        self._next_pause = 0
+        self._recent = np.empty((0, 3))              # the last sent rows, for a pause near a seam
         self.names = [j.name for j in machine.joints]
         # positions are inside the travel before their rates are judged: |p| is bounded by it
         self.magnitude = max(1.0, float(np.abs(np.r_[machine.lower, machine.upper]).max()))
@@ -109,8 +122,36 @@ class StreamValidator:
         self.use = np.maximum(self.use, use)
         self.low, self.high = np.minimum(self.low, sent.min(axis=0)), np.maximum(self.high, sent.max(axis=0))
         self.tails = (np.concatenate([tail, position])[-self.TAIL:], np.concatenate([sent_tail, sent])[-self.TAIL:])
+        self._check_pauses(sent, first, final=False)
         self.cycles += len(position)
         return targets
+
+    def close(self) -> None:
+        """The stream is complete: check the pauses within reach of its end (the final hold repeats
+        the last row after it, as the loop sends it)."""
+        self._check_pauses(np.empty((0, 3)), self.cycles, final=True)
+
+    def _check_pauses(self, sent: np.ndarray, first: int, final: bool) -> None:
+        """Each pause whose rows p - 3 .. p + 3 have come, with row p sent twice and three times."""
+        reach = self.TAIL
+        rows = np.concatenate([self._recent, sent])
+        start = first - len(self._recent)
+        end = start + len(rows)
+        while self._next_pause < len(self.pauses) and (final or self.pauses[self._next_pause] + reach < end):
+            row = self.pauses[self._next_pause]
+            self._next_pause += 1
+            if not len(rows) or row >= end:
+                continue                         # past the stream's end: nothing to stand still on
+            # before row 0 the drives stand where it is; after the last row the final hold repeats it
+            around = np.clip(np.arange(row - reach, row + reach + 1), max(start, 0), end - 1) - start
+            for copies in self.PAUSE_COPIES:
+                held = rows[np.concatenate([around[:reach + 1], np.full(copies, around[reach]), around[reach + 1:]])]
+                use = check_limits(held, self.quantum, self.machine, self.dt,
+                                   lambda what, at, *rest: self._refuse(f"the pause at cycle {row}: {what}",
+                                                                        row, *rest),
+                                   "encoded ", self.magnitude)
+                self.use = np.maximum(self.use, use)
+        self._recent = rows[-2 * reach:]
 
     def _refuse(self, what: str, cycle: int, axis: int | None, value: float, limit: str) -> None:
         where = f"t = {cycle * self.dt:.4f} s (cycle {cycle})" + (f", {self.names[axis]}" if axis is not None else "")
@@ -165,6 +206,14 @@ def path_deviation(machine: Machine, sent: np.ndarray, planned_xy: np.ndarray, a
 def validate(setpoints: Setpoints, machine: Machine) -> StreamReport:
     """Check the whole stream before anything moves (`StreamValidator`, in one piece); raise
     `SetpointError` at the first fault. Returns the figures and the targets."""
-    validator = StreamValidator(machine, setpoints.cycle_time, setpoints.plan.assembly)
+    validator = StreamValidator(machine, setpoints.cycle_time, setpoints.plan.assembly,
+                                pause_rows(setpoints.path_start, setpoints.plan.events))
     targets = validator.add(setpoints.position, setpoints.plan.xy)
+    validator.close()
     return StreamReport(*validator.use, validator.deviation, targets)
+
+
+def pause_rows(path_start: int, events) -> list[int]:
+    """The stream's rows of the plan's pauses (M0, M1, M6; `events` as (sample, ToolEvent)), whether
+    or not the run stops at an M1: the stream is validated for both."""
+    return [path_start + sample for sample, event in events if event.kind in PAUSE_KINDS]
