@@ -77,6 +77,7 @@ def test_the_terminal_is_put_back_when_the_run_fails(terminal):
     ("running", b" ", (Code.HOLD, 0.0)),
     ("held", b" ", (Code.RESUME, 0.0)),
     ("holding", b" ", (Code.RESUME, 0.0)),
+    ("paused", b" ", (Code.RESUME, 0.0)),
     ("resuming", b" ", (Code.HOLD, 0.0)),
     ("running", b"-", (Code.OVERRIDE, 0.9)),
     ("running", b"q", (Code.STOP, 0.0)),

@@ -172,3 +172,17 @@ def test_the_pause_table_has_m0_and_m6_always_and_m1_only_with_optional_stop():
     off, on = (pause_table(5, events, 105, optional) for optional in (False, True))
     assert off["row"].tolist() == [15, 45] and on["row"].tolist() == [15, 35, 45]
     assert [pause_words(p["pause"], p["tool"]) for p in on] == ["M0", "M1", "tool change T2"]
+
+
+@pytest.mark.parametrize("strategy,pauses", [("optimal", 2), ("global", 0)])
+def test_a_pause_the_stream_cannot_stand_still_on_is_noted_by_check_and_not_taken(job_files, strategy, pauses):
+    program = "G21 G90\nG0 X100 Y550\nG1 X130 F3000\nM0\nG1 Y580\nT2 M6\nG1 X100\nM30\n"
+    job = load_job(job_files(f"machine: machine.yaml\nstrategy: {strategy}\ngcode:\n  program: |\n"
+                             + "".join(f"    {line}\n" for line in program.splitlines())))
+    report = check_job(job, job.machine.home)
+    assert report.ok, report.problems
+    check = report.check
+    table = pause_table(check.path_start, check.events, check.cycles, False, check.unpaused)
+    assert len(table) == pauses and len(check.unpaused) == 2 - pauses
+    notes = [value for label, value in report.facts if label == "note" and "pause" in value]
+    assert len(notes) == 2 - pauses and all("does not stop there" in n for n in notes)

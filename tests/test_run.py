@@ -246,3 +246,118 @@ def test_an_e_stop_sends_the_quick_stop_controlword_to_every_drive_in_one_cycle(
 def short_job_targets(job, directory):
     start = json.loads((directory / "summary.json").read_text())["start_pose"]
     return check_job(job, np.array(start), keep_stream=True).validation.targets
+
+
+def gcode_job(job_files, program, extra=""):
+    return load_job(job_files("machine: machine.yaml\nstrategy: optimal\n" + extra + "gcode:\n  program: |\n"
+                              + "".join(f"    {line}\n" for line in program.splitlines())))
+
+
+def at_pause(directory, then, seen):
+    """An action for `run_with`: wait for the pause (up to 30 s), note its status in `seen`, keep it
+    0.3 s, then send `then` through the channel; again for each pause, `then` a list (a pause more
+    than the test expects is resumed, and fails its checks, rather than hanging the run)."""
+    from orthoglide.run.control import ControlError, request
+
+    def ask(message):
+        answers = request(directory, message)
+        try:
+            return next(answers)
+        finally:
+            answers.close()
+
+    def act(sims):
+        try:
+            resume(sims)
+        except ControlError:                 # the run has ended: nothing more to wait for
+            pass
+
+    def resume(sims):
+        for command in then:
+            end = time.monotonic() + 30
+            while time.monotonic() < end:
+                status = ask({"cmd": "status"})["status"]
+                if status["state"] == "paused":
+                    seen.append(status)
+                    break
+                time.sleep(0.01)
+            else:
+                return
+            time.sleep(0.3)
+            assert ask({"cmd": command})["ok"]
+            while ask({"cmd": "status"})["status"]["state"] == "paused" and time.monotonic() < end:
+                time.sleep(0.01)
+    return act
+
+
+def paused_run(job, tmp_path):
+    """What a run with pauses sent and validated: (sent, tau, state, validated targets, stream, summary)."""
+    sent = rpdo_targets(read_frames(tmp_path), NODES)
+    feedback = np.genfromtxt(tmp_path / "feedback.csv", delimiter=",", names=True)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    report = check_job(job, np.array(summary["start_pose"]), keep_stream=True)
+    assert len(sent) == len(feedback)
+    return sent, feedback["tau"], feedback["state"], report.validation.targets, report.stream, summary
+
+
+PAUSED = 7
+
+
+def summary_row(directory):
+    return json.loads((directory / "summary.json").read_text())["pauses"][0]["row"]
+
+
+def test_m0_pauses_at_its_exact_row_and_resume_continues_the_validated_stream(job_files, tmp_path, request):
+    job = gcode_job(job_files, "G21 G90\nG0 X100 Y550\nG1 X130 F3000\nM0\nG1 Y570\nM30\n")
+    seen = []
+    result = run_with(job, tmp_path, request, at_pause(tmp_path, ["resume"], seen), at=50)
+    assert result.loop.outcome == "completed"
+    assert seen and seen[0]["pause"] == "M0" and seen[0]["tau"] == summary_row(tmp_path)
+    sent, tau, state, targets, stream, summary = paused_run(job, tmp_path)
+    (pause,) = summary["pauses"]
+    row, cycle = pause["row"], pause["paused_at_cycle"]
+    assert pause["reason"] == "M0" and stream.path_start < row < len(targets) - 100
+    paused = np.flatnonzero(state == PAUSED)
+    assert len(paused) > 200 and paused[0] == cycle and np.all(np.diff(paused) == 1)
+    # up to the pause the validated rows, one per cycle; during it that row, still; after it, the
+    # validated rows again, shifted by the pause's length; then the final hold on the last row
+    np.testing.assert_array_equal(sent[:cycle + 1], targets[:row + 1])
+    assert np.all(sent[paused] == targets[row]) and np.all(tau[paused] == row)
+    after = sent[paused[-1] + 1:]
+    np.testing.assert_array_equal(after[:len(targets) - row], targets[row:])
+    assert np.all(after[len(targets) - row:] == targets[-1])
+    validate_sent(sent, tau, stream, job.machine)                    # every limit and the path tolerance
+    assert f"paused at cycle {cycle} (stream row {row}): M0" in (tmp_path / "events.log").read_text()
+
+
+def test_m1_pauses_only_with_optional_stop_and_a_tool_change_shows_its_tool(job_files, tmp_path, request):
+    program = "G21 G90\nG0 X100 Y550\nG1 X130 F3000\nM1\nG1 Y570\nT2 M6\nG1 X110\nM30\n"
+    job = gcode_job(job_files, program)
+    seen = []
+    result = run_with(job, tmp_path, request, at_pause(tmp_path, ["resume", "resume"], seen), at=50)
+    assert result.loop.outcome == "completed"
+    assert [s["pause"] for s in seen] == ["tool change T2"]
+    sent, tau, state, targets, stream, summary = paused_run(job, tmp_path)
+    assert [p["reason"] for p in summary["pauses"]] == ["tool change T2"]
+    row = summary["pauses"][0]["row"]
+    assert np.all(tau[state == PAUSED] == row) and np.all(sent[state == PAUSED] == targets[row])
+    validate_sent(sent, tau, stream, job.machine)
+
+
+def test_stop_while_paused_ends_at_rest_with_the_drives_disabled(job_files, tmp_path, request):
+    program = "G21 G90\nG0 X100 Y550\nG1 X130 F3000\nM1\nG1 Y570\nM30\n"
+    job = gcode_job(job_files, program, "optional_stop: true\n")
+    seen = []
+    result = run_with(job, tmp_path, request, at_pause(tmp_path, ["stop"], seen), at=50)
+    assert result.loop.outcome == "stopped" and [s["pause"] for s in seen] == ["M1"]
+    sent, tau, state, targets, stream, summary = paused_run(job, tmp_path)
+    row = summary["pauses"][0]["row"]
+    assert state[-1] == 5 and np.all(tau[state == PAUSED] == row) and tau[-1] == row   # stopped there, no ramp
+    assert np.all(sent[np.argmax(state == PAUSED):] == targets[row])
+    validate_sent(sent, tau, stream, job.machine)
+    frames = read_frames(tmp_path)
+    last_sync = max(i for i, f in enumerate(frames) if f[0] == 0x080)
+    for n in NODES:                   # after the last SYNC, each drive's controlword set by SDO: disabled
+        words = [struct.unpack_from("<H", f[1], 4)[0] for f in frames[last_sync:]
+                 if f[0] == 0x600 + n and f[1][1:3] == b"\x40\x60"]
+        assert words and words[-1] in (0x0000, 0x0006), (n, words)

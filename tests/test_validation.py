@@ -6,6 +6,7 @@ not by a later one.
 """
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -212,23 +213,24 @@ def test_a_pause_sent_twice_and_three_times_bounds_every_longer_pause_brute_forc
                 assert seen <= checked[order] | {0.0}, (copies, order)
 
 
-def test_a_pause_where_the_stream_moves_is_refused_also_across_a_seam(job, stream):
+def test_a_pause_where_the_stream_moves_is_found_also_across_a_seam_and_only_that_one(job, stream):
     from orthoglide.stream.validate import StreamValidator
     plan = stream.plan
-    row = 4000
-    for split in (len(stream.position), row + 1, row - 1, row + 3):
-        validator = StreamValidator(job.machine, stream.cycle_time, plan.assembly, pauses=[row])
+    row, last = 4000, len(stream.position) - 1
+    for split in (len(stream.position) - 10, row + 1, row - 1, row + 3, row + 4, row - 3):
+        validator = StreamValidator(job.machine, stream.cycle_time, plan.assembly, pauses=[row, last - 1])
         path = stream.path_start
-        with pytest.raises(sp.SetpointError, match=rf"cycle {row}\).*the pause at cycle {row}: encoded "
-                                                   "(acceleration|jerk)"):
-            validator.add(stream.position[:split], plan.xy[:max(0, split - path)])
-            validator.add(stream.position[split:], plan.xy[max(0, split - path):])
-            validator.close()
+        validator.add(stream.position[:split], plan.xy[:max(0, split - path)])
+        validator.add(stream.position[split:], plan.xy[max(0, split - path):])
+        validator.close()
+        (found,) = validator.unpaused
+        assert found[0] == row and re.search(rf"cycle {row}\).*a pause there: encoded (acceleration|jerk)", found[1])
 
 
-def test_a_pause_on_the_resting_end_of_the_stream_passes(job, stream):
+def test_a_pause_on_the_resting_end_of_the_stream_stands_still(job, stream):
     from orthoglide.stream.validate import StreamValidator
     last = len(stream.position) - 1
     validator = StreamValidator(job.machine, stream.cycle_time, stream.plan.assembly, pauses=[last - 1, last])
     validator.add(stream.position, stream.plan.xy)
     validator.close()
+    assert validator.unpaused == []

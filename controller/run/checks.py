@@ -52,6 +52,7 @@ class StreamCheck:
     events: tuple                 # the plan's tool events (sample, event)
     strategy: str
     cycle_time: float
+    unpaused: tuple = ()          # (row, why): pauses the stream cannot stand still on (logged only)
 
     @property
     def path_duration(self) -> float:
@@ -230,7 +231,7 @@ def checked_stream(job: Job, start_pose: np.ndarray | None, *, keep: bool = Fals
             v = builder.validator
             return StreamCheck(scale, planned_duration, last.stop, builder.path_start, first_targets, first_pose,
                                tuple(firsts), tuple(digests), v.use, v.deviation, v.low, v.high, schedule.events,
-                               schedule.strategy, machine.motion.cycle_time), kept
+                               schedule.strategy, machine.motion.cycle_time, tuple(v.unpaused)), kept
 
 
 def cyclic_frames(machine: Machine) -> tuple:
@@ -287,6 +288,10 @@ def check_job(job: Job, start_pose: np.ndarray | None, *, keep_stream: bool = Fa
                                                  check.planned_duration)
             report.validation = StreamReport(*check.use, check.path_deviation, targets)
         _stream_facts(report, job, check)
+        for row, why in check.unpaused:
+            report.add("note", f"the pause at cycle {row} is logged only, the job does not stop there: the stream "
+                               f"does not stand still on it ({why}; with global the table moves through the tool's "
+                               f"stops: optimal, least_norm and fixed pause there)")
         try:
             rate = rate_limits(check.use * machine.limits, machine)
         except ValueError as exc:

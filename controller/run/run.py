@@ -117,7 +117,10 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
         if not again.ok:
             raise RunRefused("; ".join(again.problems))
         check = again.check
-        pauses = pause_table(check.path_start, check.events, check.cycles, optional_stop or job.optional_stop)
+        pauses = pause_table(check.path_start, check.events, check.cycles, optional_stop or job.optional_stop,
+                             check.unpaused)
+        for row, why in check.unpaused:
+            log.warning("the pause at cycle %d is logged only, the job does not stop there: %s", row, why)
         facts = {"tool_events": _tool_events(check), "path_start_cycle": check.path_start,   # logged only: no
                  "stream_cycles": check.cycles, "time_scale": check.time_scale,               # outputs are wired yet
                  "pauses": [{"row": int(p["row"]), "reason": pause_words(p["pause"], p["tool"])} for p in pauses]}

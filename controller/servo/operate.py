@@ -175,12 +175,15 @@ def pause_words(pause: int, tool: float) -> str:
     return {Pause.PROGRAM: "M0", Pause.OPTIONAL: "M1", Pause.NONE: ""}[pause]
 
 
-def pause_table(path_start: int, events, cycles: int, optional_stop: bool) -> np.ndarray:
+def pause_table(path_start: int, events, cycles: int, optional_stop: bool, unpaused=()) -> np.ndarray:
     """The loop's pauses (`PAUSE` rows, in order) from the first pass's tool events: M0 and M6
-    always, M1 if `optional_stop`; none on the stream's last row, where the job ends at rest."""
+    always, M1 if `optional_stop`; none on the stream's last row, where the job ends at rest, nor
+    on the rows the validation found the stream does not stand still on (`unpaused`: (row, why))."""
+    moving = {row for row, _ in unpaused}
     table = [(path_start + sample, PAUSE_OF_EVENT[event.kind], math.nan if event.value is None else event.value)
              for sample, event in events if event.kind in PAUSE_OF_EVENT
-             and path_start + sample < cycles - 1 and (event.kind != "optional_pause" or optional_stop)]
+             and path_start + sample < cycles - 1 and path_start + sample not in moving
+             and (event.kind != "optional_pause" or optional_stop)]
     return np.array(table, PAUSE)
 
 

@@ -11,7 +11,9 @@ which it then sends again until the operator resumes. That is part of what is
 validated: at each pause row the stream is checked with the row sent twice and three
 times. A row sent more often adds only differences of equal rows (zeros) to those of
 three times (the highest difference spans four rows), so the two cases prove every
-length of pause.
+length of pause. A pause row that fails (the stream does not stand still there: `global`
+moves the table through the tool's exact stops) does not refuse the job; it is listed in
+`unpaused` with the reason, and the loop does not stop there.
 """
 
 from __future__ import annotations
@@ -91,6 +93,7 @@ class StreamValidator:
         self.pauses = sorted(int(p) for p in pauses)
         self._next_pause = 0
         self._recent = np.empty((0, 3))              # the last sent rows, for a pause near a seam
+        self.unpaused: list[tuple[int, str]] = []   # pause rows the stream cannot stand still on, and why
         self.names = [j.name for j in machine.joints]
         # positions are inside the travel before their rates are judged: |p| is bounded by it
         self.magnitude = max(1.0, float(np.abs(np.r_[machine.lower, machine.upper]).max()))
@@ -144,13 +147,18 @@ class StreamValidator:
                 continue                         # past the stream's end: nothing to stand still on
             # before row 0 the drives stand where it is; after the last row the final hold repeats it
             around = np.clip(np.arange(row - reach, row + reach + 1), max(start, 0), end - 1) - start
-            for copies in self.PAUSE_COPIES:
-                held = rows[np.concatenate([around[:reach + 1], np.full(copies, around[reach]), around[reach + 1:]])]
-                use = check_limits(held, self.quantum, self.machine, self.dt,
-                                   lambda what, at, *rest: self._refuse(f"the pause at cycle {row}: {what}",
-                                                                        row, *rest),
-                                   "encoded ", self.magnitude)
-                self.use = np.maximum(self.use, use)
+            uses = []
+            try:
+                for copies in self.PAUSE_COPIES:
+                    held = rows[np.concatenate([around[:reach + 1], np.full(copies, around[reach]),
+                                                around[reach + 1:]])]
+                    uses.append(check_limits(held, self.quantum, self.machine, self.dt,
+                                             lambda what, at, *rest: self._refuse(f"a pause there: {what}", row, *rest),
+                                             "encoded ", self.magnitude))
+            except SetpointError as exc:
+                self.unpaused.append((row, str(exc)))
+            else:
+                self.use = np.max([self.use, *uses], axis=0)
         self._recent = rows[-2 * reach:]
 
     def _refuse(self, what: str, cycle: int, axis: int | None, value: float, limit: str) -> None:
