@@ -51,6 +51,7 @@ class Job:
     initial_table_position: float | None
     objective: Objective = Objective()
     placement: Placement = Placement()      # already applied to `path`; kept to write the job back
+    optional_stop: bool = False             # M1 pauses the job (as M0) when on; `run --optional-stop` too
 
     @property
     def path_limits(self) -> PathLimits:
@@ -244,5 +245,7 @@ def load_job(path: str | FilePath, *, whole: bool = False) -> Job:
                                  whole)
     events = tuple(replace(e, hold=e.hold + settle) if (settle := machine.settle_time(e.kind)) else e
                    for e in events)               # the motion waits for the outputs the event switches
+    optional_stop = root.boolean("optional_stop", False)
     root.done()
-    return Job(str(path), machine, strategy, placement.path(Path(segments, events)), initial, objective, placement)
+    return Job(str(path), machine, strategy, placement.path(Path(segments, events)), initial, objective, placement,
+               optional_stop)

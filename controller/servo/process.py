@@ -137,7 +137,7 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
             if verdict[0] != "go":
                 group.bring_down()
                 return
-            total, rate = verdict[1:]            # setpoint rows of the validated job, what its rate may do
+            total, rate, pauses = verdict[1:]    # setpoint rows of the validated job, what its rate may do, its pauses
             try:
                 group.enable(counts)
             except DriveError as exc:
@@ -148,7 +148,7 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
             per_row = cycle * np.array([d.counts_per_meter * d.sign for d in machine.drives])
             loop = ServoLoop(group, SetpointFeed(ring, total), cycle, spec.checks, records, stop,
                              lambda *state: stop_targets(machine, *state), operator, status, per_row,
-                             machine.quick_stop_time)
+                             machine.quick_stop_time, pauses)
             with _realtime(spec.realtime):
                 cpu = time.process_time()
                 result = loop.run()                              # a fault inside is its result
