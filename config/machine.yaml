@@ -55,3 +55,5 @@ motion:
   max_override: 1.5                   # feed override ceiling (the job's own limits may lower it)
 
 home: [0.0, 0.75, 0.75]               # rho1, rho2, rho3 (m): the rest pose; jobs start with a move from it
+# outputs:                            # optional: where spindle, coolant and tool-engaged events switch
+#   spindle: {node_id: 2, object: '0x60FE:1', bit: 16, settle: 2.0}   # (see the README, "Tool outputs")

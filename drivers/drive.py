@@ -71,11 +71,11 @@ REQUIRED = (ds.CONTROLWORD, ds.STATUSWORD, ds.MODES_OF_OPERATION, ds.MODES_OF_OP
 class DriveError(Exception):
     """A drive did not do what bring-up or bring-down asked of it."""
 
-    def __init__(self, node_id: int, state: str, message: str):
+    def __init__(self, node_id: int, state: str, message: str, what: str = "drive"):
         self.node_id = node_id
         self.state = state
         self.detail = message
-        super().__init__(f"drive {node_id} ({state}): {message}")
+        super().__init__(f"{what} {node_id} ({state}): {message}")
 
 
 def csp_configuration(node_id: int, cycle_time: float, heartbeat_period: float,
@@ -508,7 +508,7 @@ class DriveGroup:
             try:
                 self.outputs.configure(self._output_watchdog)
             except OutputError as exc:
-                raise DriveError(exc.node_id, 'NOT CONFIGURED', exc.detail) from None
+                raise DriveError(exc.node_id, 'NOT CONFIGURED', exc.detail, "output node") from None
             return np.array([drive.position() for drive in self.drives], np.int32)
         except DriveError:
             self._each(Cia402Drive.enter_pre_operational, quiet=True)
@@ -551,7 +551,7 @@ class DriveGroup:
             outputs = exc
         self._each(Cia402Drive.disable, Cia402Drive.enter_pre_operational, Cia402Drive.release_watchdog)
         if outputs is not None:
-            raise DriveError(outputs.node_id, 'OUTPUTS ON', outputs.detail)
+            raise DriveError(outputs.node_id, 'OUTPUTS ON', outputs.detail, "output node")
 
     def quick_stop(self) -> None:
         """Quick stop every drive by SDO (stop sending enabling RPDOs first)."""

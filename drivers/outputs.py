@@ -88,6 +88,12 @@ def download_frame(node_id: int, entry: ds.Entry, value: int) -> can.Message:
     return frames.message(frames.SDO_REQUEST + node_id, data)
 
 
+def output_write_words(msg: can.Message) -> str:
+    """A write frame of `download_frame`, in words for the run log: node 2 0x60FE:1 = 0x00010000."""
+    _, index, subindex, value = struct.unpack("<BHBI", msg.data)
+    return f"node {msg.arbitration_id - frames.SDO_REQUEST} 0x{index:04X}:{subindex} = 0x{value:X}"
+
+
 def _objects(outputs: Iterable[Output]) -> list[tuple[int, ds.Entry]]:
     return sorted({(o.node_id, o.entry) for o in outputs})
 

@@ -346,8 +346,11 @@ def _plan_facts(report: PreflightReport, job: Job, figures: PlanFigures) -> None
         kinds: dict[str, int] = {}
         for _, event in events:
             kinds[event.kind] = kinds.get(event.kind, 0) + 1
+        wired = ", ".join(f"{o.output.signal} node {o.output.node_id} 0x{o.output.entry.index:04X}:"
+                          f"{o.output.entry.subindex} bit {o.output.bit}" + (f" (settle {o.settle:g} s)" if o.settle else "")
+                          for o in machine.outputs)
         report.add("tool events", f"{len(events)} at rest ({', '.join(f'{n} {k}' for k, n in kinds.items())}), "
-                                  "logged only: no output is wired")
+                                  + (f"switching {wired}" if wired else "logged only: no output is wired"))
     report.add("path duration", f"{figures.end:.3f} s at the job's feeds")
     t, x, y = figures.kappa_at
     report.add("kappa", f"max {figures.kappa_max:.4f} at t = {t:.3f} s ({x:.4f}, {y:.4f}) m, "

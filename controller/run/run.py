@@ -37,6 +37,7 @@ from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
 from orthoglide.drivers import localbus
 from orthoglide.drivers.busload import BusLoadError
+from orthoglide.drivers.outputs import event_writes, output_write_words
 from orthoglide.drivers.sim_drive import SimulatedDrives, SimulatedDrivesProcess
 from orthoglide.run.checks import StreamCheck, bus_load, bus_load_fact, check_job, tool_event_cycles
 from orthoglide.run.producer import Producer, ProducerError
@@ -118,11 +119,12 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
             raise RunRefused("; ".join(again.problems))
         check = again.check
         pauses = pause_table(check.path_start, check.events, check.cycles, optional_stop or job.optional_stop)
-        facts = {"tool_events": _tool_events(check), "path_start_cycle": check.path_start,   # logged only: no
-                 "stream_cycles": check.cycles, "time_scale": check.time_scale,               # outputs are wired yet
+        facts = {"tool_events": _tool_events(check, machine), "path_start_cycle": check.path_start,
+                 "stream_cycles": check.cycles, "time_scale": check.time_scale,
                  "pauses": [{"row": int(p["row"]), "reason": pause_words(p["pause"], p["tool"])} for p in pauses]}
         return Prepared(check.first_targets, Producer.of_job(ring, job, pose, check, write, stop), again.rate,
-                        facts, check=check, pauses=pauses)
+                        facts, check=check, pauses=pauses,
+                        events=tuple((cycle, event.kind) for cycle, _, event in tool_event_cycles(check)))
 
     start = machine.home if machine.home is not None else report.check.first_pose
     return run_stream(machine, prepare, interface=interface, channel=channel, log_dir=log_dir,
@@ -141,6 +143,7 @@ class Prepared:
     check: StreamCheck | None = None
     stream: sp.Setpoints | None = None
     pauses: np.ndarray = field(default_factory=lambda: np.zeros(0, PAUSE))   # where the loop waits for resume
+    events: tuple[tuple[int, str], ...] = ()   # (stream row, kind) of the tool events, for the wired outputs
 
 
 #: From the drives' actual pose (m), the ring to fill, where the rows are recorded and how
@@ -228,7 +231,8 @@ def run_stream(machine: Machine, prepare: Prepare, *, interface: str, channel: s
             summary.update(reason=f"refused from the drives' positions: {exc}")
             servo.conn.send(("refuse",))
             raise RunRefused(f"from the drives' positions: {exc}") from None
-        servo.conn.send(("go", prepared.producer.total, prepared.rate, prepared.pauses))   # 4: enable and stream
+        servo.conn.send(("go", prepared.producer.total, prepared.rate, prepared.pauses,   # 4: enable and stream
+                         prepared.events))
         with _signals(requests), _reporting(progress, shared.records, prepared.producer.total, machine), \
                 _operating(log_dir, requests, shared, prepared.rate.ceiling, keys):
             kind, *said = _receive(servo, requests)
@@ -388,13 +392,17 @@ def _operating(log_dir: Path, requests: _Requests, shared: _Shared, ceiling: flo
         yield
 
 
-def _tool_events(check: StreamCheck) -> list[dict]:
-    """The job's tool events at their cycles, for the summary and events.log."""
+def _tool_events(check: StreamCheck, machine: Machine) -> list[dict]:
+    """The job's tool events at their cycles and the output writes they make, for the summary and events.log."""
     events = []
-    for cycle, at, event in tool_event_cycles(check):
-        log.info("tool event at cycle %d (t = %.3f s): %s%s", cycle, at, event.kind,
-                 "" if event.value is None else f" {event.value:g}")
-        events.append({"cycle": cycle, "t": at, "kind": event.kind, "value": event.value, "line": event.line})
+    timed = tool_event_cycles(check)
+    for (cycle, at, event), frames in zip(timed, event_writes([o.output for o in machine.outputs],
+                                                              [event.kind for _, _, event in timed])):
+        writes = [output_write_words(msg) for msg in frames]
+        log.info("tool event at cycle %d (t = %.3f s): %s%s%s", cycle, at, event.kind,
+                 "" if event.value is None else f" {event.value:g}", "".join(f"; {w}" for w in writes))
+        events.append({"cycle": cycle, "t": at, "kind": event.kind, "value": event.value, "line": event.line,
+                       "outputs": writes})
     return events
 
 

@@ -32,7 +32,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import can
 import numpy as np
@@ -133,13 +133,15 @@ class ServoLoop:
                  records: CycleRecords, stop: StopRequest,
                  stop_from: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
                  operator: Operator, status: Slot | None = None, counts_per_row: np.ndarray | None = None,
-                 quick_stop_time: float = 0.0, pauses: np.ndarray | None = None):
+                 quick_stop_time: float = 0.0, pauses: np.ndarray | None = None,
+                 outputs: Sequence[tuple[int, tuple[can.Message, ...]]] = ()):
         """stop_from(targets, velocity, acceleration): the joint-space stop's targets (counts) from a
         state; counts_per_row: (axes,) counts per row of the stream per m/s (cycle x counts/m x sign),
         what the interpolation between rows needs; quick_stop_time: s, the drives' longest quick stop
         ramp (`Machine.quick_stop_time`), for which an E-stop's controlword is sent before the end;
         pauses: the program's pauses (`operate.PAUSE`, in order of their rows), where path time
-        stops until the operator resumes."""
+        stops until the operator resumes; outputs: (row, writes) of the tool events that switch an
+        output, in order, each sent in the cycle whose target reaches its row (the tool at rest)."""
         self.drives, self.feed, self.cycle_time, self.checks = drives, feed, cycle_time, checks
         self.records, self.stop, self.stop_from = records, stop, stop_from
         self.operator, self.status = operator, status
@@ -152,6 +154,8 @@ class ServoLoop:
         self.pause_rows = np.append(pauses["row"], math.inf)
         self.pause_kinds, self.pause_tools = pauses["pause"].copy(), pauses["tool"].copy()
         self.paused_at = np.full(len(pauses), -1, np.int64)
+        self.output_rows = np.append(np.array([row for row, _ in outputs], float), math.inf)   # with a sentinel
+        self.output_writes = [writes for _, writes in outputs]
         self._clock: CycleClock | None = None
 
     def run(self) -> LoopResult:
@@ -220,6 +224,9 @@ class ServoLoop:
         pause = 0                          # the next pause, its row, and how far path time may go before it
         pause_at = float(pause_rows[0])
         limit = min(pause_at, end)
+        output_rows, output_writes = self.output_rows, self.output_writes
+        output = 0                         # the next tool event that switches an output, and its row
+        output_at = float(output_rows[0])
         tau, rate = 0.0, 1.0     # path time (rows of the stream) and its rate this cycle
         base = 0                 # release of row 0 of the joint-space stop
         estop_at = None          # release at which the E-stop went out
@@ -323,6 +330,10 @@ class ServoLoop:
                         pause_at = float(pause_rows[pause])
                         limit = min(pause_at, end)
             drives.send_targets(target, controlword, grid)
+            while at >= output_at:                                       # the tool at rest on an event's row
+                drives.send_outputs(output_writes[output])
+                output += 1
+                output_at = float(output_rows[output])
             sent[i & (history - 1)] = target
             # -- what the drives said about the cycles before ------------------------------
             drives.receive()

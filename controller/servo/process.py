@@ -33,6 +33,7 @@ import can
 import numpy as np
 
 from orthoglide.config.machine import Machine, quick_stop_counts
+from orthoglide.drivers.outputs import event_writes
 from orthoglide.drivers import cia402 as ds
 from orthoglide.drivers import homing
 from orthoglide.drivers.drive import DriveError, DriveGroup
@@ -80,6 +81,12 @@ def drive_group(machine: Machine, bus: can.BusABC, watchdog: bool = True) -> Dri
                       controller_heartbeat_period=machine.bus.controller_heartbeat_period,
                       quick_stop_decelerations=[quick_stop_counts(d) for d in machine.drives],
                       outputs=[o.output for o in machine.outputs])
+
+
+def output_table(machine: Machine, events) -> list[tuple[int, tuple[can.Message, ...]]]:
+    """(stream row, writes) of the tool events (row, kind) that switch a wired output, in order."""
+    writes = event_writes([o.output for o in machine.outputs], [kind for _, kind in events])
+    return [(row, frames) for (row, _), frames in zip(events, writes) if frames]
 
 
 def not_referenced(machine: Machine, group: DriveGroup) -> list[str]:
@@ -137,7 +144,7 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
             if verdict[0] != "go":
                 group.bring_down()
                 return
-            total, rate, pauses = verdict[1:]    # setpoint rows of the validated job, what its rate may do, its pauses
+            total, rate, pauses, events = verdict[1:]    # the validated job's rows, its rate, pauses, tool events
             try:
                 group.enable(counts)
             except DriveError as exc:
@@ -148,7 +155,7 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
             per_row = cycle * np.array([d.counts_per_meter * d.sign for d in machine.drives])
             loop = ServoLoop(group, SetpointFeed(ring, total), cycle, spec.checks, records, stop,
                              lambda *state: stop_targets(machine, *state), operator, status, per_row,
-                             machine.quick_stop_time, pauses)
+                             machine.quick_stop_time, pauses, output_table(machine, events))
             with _realtime(spec.realtime):
                 cpu = time.process_time()
                 result = loop.run()                              # a fault inside is its result
