@@ -10,11 +10,15 @@ Every connection to channel C listens on one Unix socket in C's directory (under
 `$XDG_RUNTIME_DIR`, or the temporary directory, in a folder only its user may enter)
 and connects to every socket already there: a full mesh of SOCK_SEQPACKET connections,
 each frame one 16-byte packet (SocketCAN's `can_frame` layout) to every other
-connection, as a CAN bus delivers every frame to every other node. Datagram sockets
+connection, as a CAN bus delivers every frame to every other node. `send_burst` sends
+several frames as one packet of n x 16 bytes (one system call per peer instead of n: a
+servo cycle's RPDOs and SYNC, the drives' TPDOs); the receiver hands them over one by
+one, in order. A packet whose length is no multiple of 16, or too long for a burst, is
+dropped and counted (`malformed`). Datagram sockets
 would need no connections, but Linux queues at most `net.unix.max_dgram_qlen` (10)
 datagrams per receiver: about one cycle of this machine's frames. Sending never waits:
-a receiver whose queue is full loses the frame, as a CAN controller whose receive FIFO
-overflows does, and the bus counts it (`overruns`). A peer that closed or died is
+a receiver whose queue is full loses the frame (a burst: all of its frames), as a CAN
+controller whose receive FIFO overflows does, and the bus counts it (`overruns`). A peer that closed or died is
 dropped; a socket file a killed process left behind is removed by the next to find it.
 Frames of one sender arrive in order; there is no order across senders.
 
@@ -32,12 +36,14 @@ import struct
 import tempfile
 import time
 from pathlib import Path
+from typing import Sequence
 
 import can
 
 logger = logging.getLogger(__name__)
 
 _FRAME = struct.Struct("<IB3x8s")       # SocketCAN's can_frame: id with flags, dlc, data
+MAX_BURST = 64                          # frames in one packet: a receiver's buffer holds any packet whole
 _EFF, _RTR, _ERR = 0x80000000, 0x40000000, 0x20000000
 
 
@@ -98,7 +104,12 @@ class LocalBus(can.BusABC):
             self._close()
             raise can.CanInitializationError(f"local bus {channel}: {exc}") from None
         self.overruns = 0               # frames a full peer queue did not take
+        self.malformed = 0              # packets received that were no whole number of frames, dropped
         self._ready: list[tuple[int, int]] = []
+        self._outbox = bytearray(MAX_BURST * _FRAME.size)               # the packet being sent
+        self._packets = tuple(memoryview(self._outbox)[:n * _FRAME.size] for n in range(MAX_BURST + 1))
+        self._inbox = bytearray(MAX_BURST * _FRAME.size)                # the packet being handed over
+        self._next = self._end = 0      # the inbox's next frame and its end (bytes)
         super().__init__(channel=channel, **kwargs)
 
     def _connect(self, path: Path) -> None:
@@ -130,19 +141,36 @@ class LocalBus(can.BusABC):
         return self._poll.fileno()
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._pack(msg, 0)
+        self._deliver(1)
+
+    def send_burst(self, messages: Sequence[can.Message], timeout: float | None = None) -> None:
+        """Several frames, in order, as one packet to every peer (`MAX_BURST` frames a packet
+        at most, more go in several): one system call per peer and packet instead of one per frame."""
+        for first in range(0, len(messages), MAX_BURST):
+            count = min(MAX_BURST, len(messages) - first)
+            for n in range(count):
+                self._pack(messages[first + n], n * _FRAME.size)
+            self._deliver(count)
+
+    def _pack(self, msg: can.Message, offset: int) -> None:
         cob = msg.arbitration_id | (_EFF if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0) \
             | (_ERR if msg.is_error_frame else 0)
         data = bytes(msg.data)
         if len(data) > 8:
             raise can.CanOperationError("local bus: CAN FD frames are not carried")
-        frame = _FRAME.pack(cob, len(data), data)
+        _FRAME.pack_into(self._outbox, offset, cob, len(data), data)
+
+    def _deliver(self, count: int) -> None:
+        """The outbox's first `count` frames, as one packet, to every peer."""
+        packet = self._packets[count]
         if self._joining.poll(0):
             self._accept()
         for fd, peer in self._sending:
             try:
-                peer.send(frame)
+                peer.send(packet)
             except BlockingIOError:
-                self.overruns += 1
+                self.overruns += count
             except OSError:              # the peer closed or died
                 self._drop(fd)
 
@@ -157,38 +185,44 @@ class LocalBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            while self._ready:
-                fd, _ = self._ready.pop()
-                frame = self._read(fd)
-                if frame is not None:
-                    return self._message(frame), False
+        while self._next == self._end:   # the last packet handed over whole: read another
+            if self._ready:
+                self._read(self._ready.pop()[0])
+                continue
             left = -1 if deadline is None else max(0.0, deadline - time.monotonic())
             self._ready = self._poll.poll(left)
             if not self._ready:
                 return None, False
+        offset = self._next
+        self._next += _FRAME.size
+        return self._message(offset), False
 
-    def _read(self, fd: int) -> bytes | None:
+    def _read(self, fd: int) -> None:
+        """One packet of `fd`'s into the inbox, if it has one."""
         if fd == self._listener.fileno():
             self._accept()
-            return None
+            return
         peer = self._peers.get(fd)
         if peer is None:
-            return None
+            return
         try:
-            frame = peer.recv(_FRAME.size)
+            size = peer.recv_into(self._inbox, 0, socket.MSG_TRUNC)     # the packet's length, even if cut
         except BlockingIOError:
-            return None
+            return
         except OSError:
-            frame = b""
-        if not frame:                    # the peer closed its end
+            size = 0
+        if not size:                     # the peer closed its end
             self._drop(fd)
-            return None
+            return
         self._ready.append((fd, 0))      # it may hold more: read it again before polling
-        return frame
+        if size % _FRAME.size or size > len(self._inbox):
+            self.malformed += 1
+            logger.debug("local bus %s: a packet of %d bytes dropped", self._channel, size)
+            return
+        self._next, self._end = 0, size
 
-    def _message(self, frame: bytes) -> can.Message:
-        cob, dlc, data = _FRAME.unpack(frame)
+    def _message(self, offset: int) -> can.Message:
+        cob, dlc, data = _FRAME.unpack_from(self._inbox, offset)
         return can.Message(timestamp=time.time(), arbitration_id=cob & 0x1FFFFFFF, is_extended_id=bool(cob & _EFF),
                            is_remote_frame=bool(cob & _RTR), is_error_frame=bool(cob & _ERR), dlc=dlc,
                            data=data[:dlc], channel=self._channel, is_rx=True, check=False)
