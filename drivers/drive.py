@@ -422,6 +422,11 @@ class DriveGroup:
                                    if controller_node_id is not None else None)
         self._heartbeat_every = 0
         self._cycles, self._beat_period = 0, -1
+        # A cycle's frames, in order, for a bus that sends several as one (`send_burst`, the local bus's)
+        self._send_burst = getattr(bus, "send_burst", None)
+        self._cycle_frames = (*self._rpdo_messages, self.sync)
+        self._beating_frames = self._cycle_frames + ((self._heartbeat_message,)
+                                                     if self._heartbeat_message is not None else ())
 
     def frames_per_cycle(self) -> tuple:
         """Every frame this configuration puts on the bus, per cycle (see `busload.csp_frames`)."""
@@ -538,12 +543,13 @@ class DriveGroup:
         heartbeat goes out in the first cycle sent of each heartbeat period, so a loop that
         misses cycles still beats at the period, and one that stalls does not beat at all.
 
-        A frame the bus refuses with `can.CanOperationError` (on SocketCAN: ENOBUFS, or
-        "Transmit buffer full", when the adapter's transmit queue is full) is sent again
-        every `SEND_RETRY_PAUSE` until `SEND_RETRY_FRACTION` of a cycle has passed since
-        the cycle's first refusal (and `SEND_RETRY_TRIES` times at least), then the error is
-        raised: the queue drains at the bus's pace, so a short burst is absorbed within the
-        cycle, a dead bus is a fault.
+        Where the bus offers `send_burst` the cycle's frames go as one burst (one system call
+        on the local bus), else one by one. A frame (or burst) the bus refuses with
+        `can.CanOperationError` (on SocketCAN: ENOBUFS, or "Transmit buffer full", when the
+        adapter's transmit queue is full) is sent again every `SEND_RETRY_PAUSE` until
+        `SEND_RETRY_FRACTION` of a cycle has passed since the cycle's first refusal (and
+        `SEND_RETRY_TRIES` times at least), then the error is raised: the queue drains at
+        the bus's pace, so a short burst is absorbed within the cycle, a dead bus is a fault.
         """
         self._retry_until = 0.0
         payload = self._rpdo
@@ -551,13 +557,19 @@ class DriveGroup:
         payload["target_position"] = targets
         for msg, (start, stop) in zip(self._rpdo_messages, self._rpdo_bytes):
             msg.data = self._rpdo_view[start:stop].tobytes()
-            self._send(msg)
-        self._send(self.sync)
+        beat = False
         if self._heartbeat_every:
             period = (self._cycles if cycle is None else cycle) // self._heartbeat_every
-            if period != self._beat_period:
-                self._send(self._heartbeat_message)
-                self._beat_period = period
+            beat = period != self._beat_period
+        frames = self._beating_frames if beat else self._cycle_frames
+        if self._send_burst is not None:
+            self._send(self._send_burst, frames)
+        else:
+            send = self.bus.send
+            for msg in frames:
+                self._send(send, msg)
+        if self._heartbeat_every:
+            self._beat_period = period
             self._cycles += 1
 
     def receive(self) -> None:
@@ -573,13 +585,14 @@ class DriveGroup:
             elif cob in heartbeat and msg.data:
                 self.faults.on_heartbeat(heartbeat[cob], msg.data[0] & 0x7F)
 
-    def _send(self, msg: can.Message) -> None:
+    def _send(self, send, frames) -> None:
+        """`send(frames)`: a frame by `bus.send` or a burst by `bus.send_burst`, with the retry rule."""
         try:
-            self.bus.send(msg)
+            send(frames)
         except can.CanOperationError as exc:
-            self._send_again(msg, exc)
+            self._send_again(send, frames, exc)
 
-    def _send_again(self, msg: can.Message, error: can.CanOperationError) -> None:
+    def _send_again(self, send, frames, error: can.CanOperationError) -> None:
         now = time.perf_counter()
         if not self._retry_until:
             self._retry_until = now + SEND_RETRY_FRACTION * self.cycle_time
@@ -589,7 +602,7 @@ class DriveGroup:
             time.sleep(SEND_RETRY_PAUSE)
             self.send_retries += 1
             try:
-                self.bus.send(msg)
+                send(frames)
                 return
             except can.CanOperationError as exc:
                 error = exc

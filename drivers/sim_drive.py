@@ -707,10 +707,14 @@ class SimulatedDrives:
                     drive.on_nmt(command)
 
     def _on_sync(self, msg: can.Message) -> None:
-        send = self._bus.send
-        for drive in self.drives.values():
-            for tpdo in drive.on_sync():
-                send(tpdo)
+        """Every drive's TPDOs due at this SYNC: one burst where the bus sends bursts, else frame by frame."""
+        due = [tpdo for drive in self.drives.values() for tpdo in drive.on_sync()]
+        burst = getattr(self._bus, "send_burst", None)
+        if burst is not None:
+            burst(due)
+        else:
+            for tpdo in due:
+                self._bus.send(tpdo)
 
     def _on_other(self, msg: can.Message) -> None:
         """An RPDO (at whatever COB-ID it was given) or another node's heartbeat."""

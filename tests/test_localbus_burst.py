@@ -13,15 +13,22 @@ import multiprocessing
 import os
 import socket
 import struct
+import sys
 
 import can
+import numpy as np
 import pytest
 
+from orthoglide.drivers import cia402 as ds
 from orthoglide.drivers import frames
+from orthoglide.drivers.drive import DriveGroup
 from orthoglide.drivers.localbus import MAX_BURST, LocalBus
+from orthoglide.servo.runlog import FRAME, CapturedBus, FrameReader
+from orthoglide.servo.shared import Ring
 
 CONTEXT = multiprocessing.get_context("spawn")
 CAN_FRAME = struct.Struct("<IB3x8s")            # SocketCAN's can_frame, as the kernel lays it out
+NODES = (1, 2, 3)
 
 
 @pytest.fixture
@@ -117,3 +124,111 @@ def test_a_packet_that_is_no_whole_number_of_frames_is_dropped_and_counted(chann
         assert bus.malformed == 4
         assert bus._peers                     # the sender of bad packets is still a peer
         peer.close()
+
+
+def group_on(bus, controller_node_id=None) -> DriveGroup:
+    return DriveGroup(bus, NODES, cycle_time=0.001, heartbeat_period=0.05, following_error_windows=[1000] * 3,
+                      controller_node_id=controller_node_id, controller_heartbeat_period=0.002)
+
+
+def cycle_frames(targets, controlword=ds.CW_ENABLE_OPERATION):
+    """A cycle's frames as can_frame fields (id, dlc, 8 bytes): RPDO1s (controlword, target), SYNC."""
+    return [(frames.RPDO1 + n, 6, struct.pack("<Hi", controlword, t).ljust(8, b"\0"))
+            for n, t in zip(NODES, targets)] + [(frames.SYNC, 0, bytes(8))]
+
+
+def test_send_targets_sends_a_cycle_as_one_burst_with_the_heartbeat_when_due(channel):
+    with can.Bus(interface="local", channel=channel) as bus:
+        peer = raw_peer(bus)
+        group = group_on(bus, controller_node_id=0x7F).open()
+        with group.cyclic():
+            packets(peer)                                  # whatever the heartbeat task sent before
+            for cycle, targets in enumerate(([10, -20, 30], [11, -21, 31], [12, -22, 32])):
+                group.send_targets(np.array(targets, np.int32), cycle=cycle)
+            got = packets(peer)
+        group.close()
+        peer.close()
+    beat = (frames.HEARTBEAT + 0x7F, 1, bytes([ds.NMT_OPERATIONAL]).ljust(8, b"\0"))
+    assert [len(p) // 16 for p in got] == [5, 4, 5]         # a heartbeat every 2 cycles
+    decoded = [[CAN_FRAME.unpack_from(p, 16 * i) for i in range(len(p) // 16)] for p in got]
+    assert decoded == [cycle_frames([10, -20, 30]) + [beat], cycle_frames([11, -21, 31]),
+                       cycle_frames([12, -22, 32]) + [beat]]
+
+
+class RefusingLocalBus(LocalBus):
+    """The local bus refusing its first `refusals` bursts, as a full transmit queue refuses frames."""
+
+    def __init__(self, *args, refusals: int = 0, **kw):
+        super().__init__(*args, **kw)
+        self.refusals = refusals
+
+    def send_burst(self, messages, timeout=None):
+        if self.refusals:
+            self.refusals -= 1
+            raise can.CanOperationError("Failed to transmit: No buffer space available")
+        super().send_burst(messages, timeout)
+
+
+def test_a_refused_burst_is_sent_again_whole_and_a_dead_one_raises(channel):
+    receiver = can.Bus(interface="local", channel=channel)
+    bus = RefusingLocalBus(channel, refusals=3)
+    try:
+        group = group_on(bus)
+        group.send_targets(np.array([1, 2, 3], np.int32))
+        assert group.send_retries == 3
+        got = [(m.arbitration_id, bytes(m.data).ljust(8, b"\0")) for m in iter(lambda: receiver.recv(0.2), None)]
+        assert got == [(cob, data) for cob, _, data in cycle_frames([1, 2, 3])]       # once each, in order
+        bus.refusals = 10 ** 6
+        with pytest.raises(can.CanOperationError):
+            group.send_targets(np.array([1, 2, 3], np.int32))
+    finally:
+        bus.shutdown()
+        receiver.shutdown()
+
+
+def test_the_capture_forwards_bursts_records_each_frame_and_keeps_nothing_per_cycle(channel):
+    ring = Ring(FRAME, 1 << 12)
+    receiver = can.Bus(interface="local", channel=channel)
+    bus = CapturedBus(can.Bus(interface="local", channel=channel), ring)
+    virtual = CapturedBus(can.Bus(interface="virtual", channel=channel), Ring(FRAME, 16))
+    try:
+        assert not hasattr(virtual, "send_burst")           # frame by frame where the bus has no bursts
+        peer = raw_peer(bus.bus)
+        group = group_on(bus)
+        group.send_targets(np.array([5, 6, 7], np.int32))
+        assert [len(p) for p in packets(peer)] == [4 * 16]
+        messages, lost = FrameReader(ring).take()
+        assert lost == 0
+        assert [(m.arbitration_id, bytes(m.data).ljust(8, b"\0"), m.is_rx) for m in messages] == [
+            (cob, data, False) for cob, _, data in cycle_frames([5, 6, 7])]
+        peer.close()
+        receiver.shutdown()                                 # no receiver whose queue would grow
+        targets = np.array([5, 6, 7], np.int32)
+        for _ in range(1000):
+            group.send_targets(targets)
+        before = sys.getallocatedblocks()
+        for _ in range(20_000):
+            group.send_targets(targets)
+        assert sys.getallocatedblocks() - before < 100      # nothing kept per cycle (20,000 sent)
+    finally:
+        bus.shutdown()
+        virtual.shutdown()
+        ring.close()
+        virtual._frames.close()
+
+
+def test_the_simulated_drives_answer_a_sync_with_one_burst_of_their_tpdos(channel):
+    from orthoglide.drivers.sim_drive import SimulatedDrives
+
+    with SimulatedDrives("local", channel, NODES) as sims, can.Bus(interface="local", channel=channel) as bus:
+        peer = raw_peer(sims._bus)
+        bus.send(frames.message(frames.NMT, bytes([ds.NMT_START, 0])))
+        packets(peer)                                      # the NMT start, heartbeats
+        for _ in range(3):
+            bus.send(frames.sync_message())
+        got = [p for p in packets(peer) if len(p) > 16 or CAN_FRAME.unpack(p)[0] & ~0x7F != frames.HEARTBEAT]
+        peer.close()
+    assert len(got) == 3                                   # one packet per SYNC
+    for packet in got:
+        cobs = [CAN_FRAME.unpack_from(packet, 16 * i)[0] for i in range(len(packet) // 16)]
+        assert [c for c in cobs if c & ~0x7F == frames.TPDO1] == [frames.TPDO1 + n for n in NODES]

@@ -25,7 +25,7 @@ import struct
 import threading
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import can
 import numpy as np
@@ -85,6 +85,8 @@ class CapturedBus(can.BusABC):
     failure of the run log. Sends and receives of bring-up come from two threads (the
     caller's, canopen's notifier): a lock keeps the ring's one-writer rule, and is held
     across a send, so that a reply the notifier receives meanwhile is recorded after it.
+    Where the wrapped bus sends bursts (`send_burst`), so does the capture, recording every
+    frame of a burst, in order.
     """
 
     def __init__(self, bus: can.BusABC, frames: Ring):
@@ -92,6 +94,8 @@ class CapturedBus(can.BusABC):
         self.channel_info = bus.channel_info
         self._frames = frames
         self._lock = threading.Lock()
+        if hasattr(bus, "send_burst"):       # offered only where the bus has it: others send frame by frame
+            self.send_burst = self._send_burst
         super().__init__(channel=bus.channel_info)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -99,6 +103,13 @@ class CapturedBus(can.BusABC):
             stamp = time.time()
             self.bus.send(msg, timeout)
             self._put(msg, stamp, 0)
+
+    def _send_burst(self, messages: Sequence[can.Message], timeout: float | None = None) -> None:
+        with self._lock:
+            stamp = time.time()
+            self.bus.send_burst(messages, timeout)
+            for msg in messages:
+                self._put(msg, stamp, 0)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self.bus.recv(timeout)
