@@ -640,7 +640,7 @@ class DriveGroup:
     def send_outputs(self, writes: Sequence[can.Message]) -> None:
         """A tool event's output writes (`outputs.event_writes`), each to be answered in time."""
         for msg in writes:
-            self._send(msg)
+            self._send(self.bus.send, msg)
             self.output_answers.sent(msg, time.monotonic())
 
     def _send(self, send, frames) -> None:

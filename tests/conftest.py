@@ -71,6 +71,18 @@ path:
 """
 
 
+@pytest.fixture(scope="session", autouse=True)
+def private_local_buses():
+    """This test session's local-bus channels in a folder of its own: two sessions at once (two
+    worktrees, CI beside a developer) would otherwise meet on the same channel names, each
+    run talking to the other's simulated drives."""
+    with tempfile.TemporaryDirectory(prefix="lb") as directory:
+        patch = pytest.MonkeyPatch()
+        patch.setenv("XDG_RUNTIME_DIR", directory)
+        yield directory
+        patch.undo()
+
+
 @pytest.fixture
 def runtime_dir(monkeypatch):
     """XDG_RUNTIME_DIR (where the local bus keeps its sockets) in a short new folder: a Unix
