@@ -64,7 +64,7 @@ MACHINE_CASES = [
      "drives.slider_b", r"missing key"),
     ("a drive too many", {"slider_b: {node_id": "slider_b: {node_id: 3, counts_per_meter: 100000000, "
                                                 "following_error: 0.002}\n  spindle: {node_id: 4}"},
-     "spindle", "drives.spindle", r"unknown drive: the machine has exactly the drives table, slider_a, slider_b"),
+     "spindle: {node_id: 4}", "drives.spindle", r"unknown drive: the machine has exactly the drives table, slider_a, slider_b"),
     ("unknown bus interface", {"interface:": "interface: pcann"}, "interface:",
      "bus.interface", r"must be one of canalystii, .*, virtual; got 'pcann' \(did you mean 'pcan'\?\)"),
     # the drives' EDS, the controller's heartbeat, the NMT reset and can.Bus's options (issue 10)
@@ -176,10 +176,10 @@ MACHINE_CASES = [
      "spindel", "outputs.spindel", r"unknown signal \(did you mean 'spindle'\?\): the signals are spindle, "),
     ("a drive's outputs on a node that is no drive", {"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n  spindle: "
                                                                "{node_id: 9, object: '0x60FE:1', bit: 16}"},
-     "spindle", "outputs.spindle.node_id", r"9 is no drive of the machine: 0x60FE:1 is a drive's digital outputs"),
+     "{node_id: 9, object", "outputs.spindle.node_id", r"9 is no drive of the machine: 0x60FE:1 is a drive's digital outputs"),
     ("the brake bit of a drive's outputs", {"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n  spindle: "
                                                      "{node_id: 2, object: '0x60FE:1', bit: 0}"},
-     "spindle", "outputs.spindle.bit", r"must be >= 16, got 0"),
+     "bit: 0}", "outputs.spindle.bit", r"must be >= 16, got 0"),
     ("an I/O node on a drive's node id", {"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n  coolant_flood: "
                                                    "{node_id: 3, object: '0x6200:1', bit: 0}"},
      "coolant_flood", "outputs.coolant_flood.node_id", r"3 is the slider_b drive: a CiA 401 I/O node needs"),
@@ -189,7 +189,7 @@ MACHINE_CASES = [
      "coolant_mist", "outputs.coolant_mist.bit", r"bit 2 of 0x6200:1 on node 20 is coolant_flood's already"),
     ("an output object of another kind", {"home:": "home: [0.0, 0.75, 0.75]\noutputs:\n  spindle: "
                                                    "{node_id: 2, object: '0x6041:0', bit: 16}"},
-     "spindle", "outputs.spindle.object", r"0x6041:0: the outputs are 0x60FE:1 \(a drive's\) or 0x6200:1..254"),
+     "0x6041:0", "outputs.spindle.object", r"0x6041:0: the outputs are 0x60FE:1 \(a drive's\) or 0x6200:1..254"),
     # the E-stop's ramp (issue 14)
     ("a negative quick stop deceleration", {"slider_a: {node_id": SLIDER_A + "quick_stop_deceleration: -5}"},
      "slider_a: {node_id", "drives.slider_a.quick_stop_deceleration", r"must be > 0 m/s\^2, got -5"),
