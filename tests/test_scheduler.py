@@ -68,6 +68,16 @@ def test_clock_sleeps_to_deadline_minus_tail_then_busy_waits():
     assert t.sleeps[0] * 1e9 == pytest.approx(clock.deadline_ns(0) - 200 * US - before - t.tick_ns)
 
 
+def test_the_spin_is_the_busy_tail_less_what_the_sleep_overslept_into_it():
+    t = FakeTime(oversleep=lambda: 50 * US)
+    clock = fake_clock(t, busy_tail_s=200e-6)
+    clock.start()
+    for _ in range(100):
+        clock.wait_next()
+        t.work(300 * US)
+    assert clock.stats().spin_us == pytest.approx(150, abs=1)
+
+
 def test_slow_cycle_skips_the_missed_deadlines_and_keeps_the_grid():
     t = FakeTime()
     clock = fake_clock(t)
@@ -150,7 +160,7 @@ def test_ring_keeps_the_last_samples_and_counts_every_release():
 def test_stats_is_a_frozen_dataclass_with_the_documented_fields():
     fields = [f.name for f in dataclasses.fields(CycleStats)]
     assert fields == ["cycles", "late", "missed", "p50_us", "p90_us", "p99_us", "p99_9_us",
-                      "max_us"]
+                      "max_us", "spin_us"]
     clock = CycleClock(0.001, 2)
     clock.start(epoch_ns=0)
     clock.mark(0)
@@ -193,6 +203,6 @@ def test_bench_returns_both_loops_as_one_json_object():
     assert decoded["period_s"] == 0.001 and decoded["cycles"] == 20
     for loop in ("project", "naive", "absolute_sleep"):
         assert set(decoded[loop]) == {"cycles", "late", "missed", "p50_us", "p90_us", "p99_us",
-                                      "p99_9_us", "max_us"}
+                                      "p99_9_us", "max_us", "spin_us"}
         assert decoded[loop]["cycles"] == 20
     assert "sleep(period)" in format_table(result)

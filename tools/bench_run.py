@@ -73,7 +73,7 @@ def run(job: str, log: Path, client: bool) -> dict:
 def row(name: str, f: dict) -> str:
     cpu = f"{f['cpu_per_cycle_us']:9.1f} {f['cores']:6.3f}" if "cores" in f else f"{'-':>9} {'-':>6}"
     return (f"{name:34} {f['p50_us']:8.2f} {f['p99_us']:8.2f} {f['p99_9_us']:9.2f} {f['max_us']:9.1f} "
-            f"{f['late']:6d} {f['missed']:7d} {cpu}")
+            f"{f['late']:6d} {f['missed']:7d} {cpu} {f.get('spin_us', float('nan')):6.1f}")
 
 
 def main() -> int:
@@ -101,7 +101,7 @@ def main() -> int:
                 for h in hogs:
                     h.kill()
     print(f"{'case':34} {'p50 us':>8} {'p99 us':>8} {'p99.9 us':>9} {'max us':>9} {'late':>6} {'missed':>7} "
-          f"{'cpu/cycle':>9} {'cores':>6}")
+          f"{'cpu/cycle':>9} {'cores':>6} {'spin':>6}")
     for name, figures in cases:
         print(row(name, figures))
     plain = dict(cases)["run"]

@@ -11,6 +11,12 @@ the scheduling of the thread that runs it.
 How a cycle is released (`CycleClock.wait_next`): the clock sleeps to ``deadline - busy_tail``
 (``time.sleep`` may wake tens to hundreds of microseconds late, more under load) and then
 busy-waits the tail on the clock itself, so the usual sleep overshoot is absorbed by the tail.
+The tail is spun, not slept: it costs the core (`CycleStats.spin_us`, about 160 us of a
+1 ms cycle on this project's 2-core machine; a kernel that wakes sleepers within a few
+tens of microseconds, PREEMPT_RT, takes a shorter one: ``busy_tail_s``). A tail that
+follows the overshoot (up when a sleep reaches it, down otherwise) was tried: it spun
+about 98 us instead, and the 99.9th percentile of lateness doubled; so did a timer
+slack of 1 ns (prctl PR_SET_TIMERSLACK) against the default.
 
 Lateness and the missed-cycle policy, stated once here for the loop and the benchmark:
 
@@ -71,6 +77,7 @@ class CycleStats:
     p99_us: float
     p99_9_us: float
     max_us: float
+    spin_us: float = float("nan")    # the busy tail actually spun, per release (the clock's CPU beyond sleeping)
 
 
 class CycleClock:
@@ -127,6 +134,7 @@ class CycleClock:
         self._missed = 0
         self._skipped = 0
         self._max_ns = 0
+        self._spun_ns = 0
 
     # -- the loop ---------------------------------------------------------------------------
 
@@ -157,8 +165,10 @@ class CycleClock:
         if now < wake:
             self._sleep((wake - now) / NS_PER_S)
             now = clock_ns()
+        spinning = now
         while now < deadline:
             now = clock_ns()
+        self._spun_ns += now - spinning
         return self.mark(now)
 
     def mark(self, now_ns: int) -> int:
@@ -240,7 +250,7 @@ class CycleClock:
         p = np.percentile(samples, PERCENTILES) / 1000.0
         return CycleStats(self._cycles, self._late, self._missed,
                           float(p[0]), float(p[1]), float(p[2]), float(p[3]),
-                          self._max_ns / 1000.0)
+                          self._max_ns / 1000.0, self._spun_ns / self._cycles / 1000.0)
 
 
 # -- real-time scheduling of the calling thread -----------------------------------------------
