@@ -8,6 +8,7 @@ import termios
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from orthoglide.run.keys import ESCAPE_WAIT, Keys
@@ -140,3 +141,40 @@ def test_a_terminal_that_goes_away_ends_the_thread_and_nothing_is_left(terminal)
             time.sleep(0.01)
         assert not any(t.name == "keys" for t in threading.enumerate())
     assert set(threading.enumerate()) == threads
+
+
+def test_orthoglide_run_takes_its_terminals_keys(job_files, tmp_path):
+    """`orthoglide run` in a terminal (a pty): space holds the job on the path, q stops it,
+    exit 130 as for Ctrl-C; the run log shows the hold and the stop."""
+    import json
+    import subprocess
+    import sys
+    import time
+
+    from conftest import PAPER_JOB_TEXT
+
+    job = job_files(PAPER_JOB_TEXT)
+    master, slave = pty.openpty()
+    log = tmp_path / "run"
+    run = subprocess.Popen([sys.executable, "-m", "orthoglide", "run", str(job), "--no-realtime", "--log", str(log)],
+                           stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    os.close(slave)
+    try:
+        feedback = log / "feedback.csv"
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not (feedback.exists() and feedback.read_text().count("\n") > 1500):
+            time.sleep(0.05)
+        os.write(master, b" ")                          # hold
+        time.sleep(3.0)
+        os.write(master, b"q")                          # stop (held already: at once)
+        out, err = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+        os.close(master)
+    assert run.returncode == 130, err
+    assert out.startswith("stopped"), out
+    states = np.genfromtxt(feedback, delimiter=",", names=True)["state"]
+    assert (states == 2).sum() > 100                    # held on the path for a while (State.HELD)
+    summary = json.loads((log / "summary.json").read_text())
+    assert summary["outcome"] == "stopped" and summary["stop_cycle"] < summary["stream_cycles"]

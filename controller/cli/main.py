@@ -210,8 +210,9 @@ def cmd_run(args) -> int:
 
     print(f"{args.job}: {interface} bus '{channel}', log in {log_dir}", file=sys.stderr)
     try:
+        keys = sys.stdin.fileno() if sys.stdin is not None and sys.stdin.isatty() and not args.no_keys else None
         result = run_job(job, interface=interface, channel=channel, log_dir=log_dir, progress=progress,
-                         realtime=not args.no_realtime, optional_stop=args.optional_stop)
+                         realtime=not args.no_realtime, optional_stop=args.optional_stop, keys=keys)
     finally:
         if tty:
             print(file=sys.stderr)
@@ -643,6 +644,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--log", help="run log directory (default runs/DATE-TIME, made unique)")
     run.add_argument("--overwrite", action="store_true", help="replace the run log already in --log")
     run.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO and locked memory")
+    run.add_argument("--no-keys", action="store_true",
+                     help="do not take keys from the terminal (space hold/resume, + - override, Esc or q stop)")
     run.add_argument("--optional-stop", action="store_true",
                      help="pause at M1 as at M0 (as the job's optional_stop: true)")
     run.set_defaults(run=cmd_run)
