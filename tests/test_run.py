@@ -412,3 +412,31 @@ def test_stop_while_paused_ends_at_rest_with_the_drives_disabled(job_files, tmp_
         words = [struct.unpack_from("<H", f[1], 4)[0] for f in frames[last_sync:]
                  if f[0] == 0x600 + n and f[1][1:3] == b"\x40\x60"]
         assert words and words[-1] in (0x0000, 0x0006), (n, words)
+
+
+def test_drives_standing_at_home_to_the_count_take_the_first_check_without_a_second(short_job, tmp_path, request,
+                                                                                     monkeypatch):
+    """The check from the drives' positions is the one before the bus was opened when they stand
+    at home to the count (the same job from the same pose): checked once, not twice; anywhere
+    else it is made again from there."""
+    import orthoglide.run.run as run_module
+    poses = []
+
+    def counted(job, pose, **options):
+        poses.append(None if pose is None else np.array(pose))
+        return check_job(job, pose, **options)
+
+    monkeypatch.setattr(run_module, "check_job", counted)
+    result = run_with(short_job, tmp_path, request)
+    assert result.loop.outcome == "completed" and len(poses) == 1
+    sent = check_run(tmp_path, short_job.machine)                  # the frames are the validated stream
+    assert len(sent) > 0
+    poses.clear()
+    elsewhere = home_counts_of(short_job.machine, short_job.machine.home + np.array([0.0, 0.001, 0.0]))
+    channel = channel_name(request) + "-b"
+    sims = SimulatedDrives("virtual", channel, list(NODES), positions=elsewhere).start()
+    try:
+        run_job(short_job, interface="virtual", channel=channel, log_dir=tmp_path / "b", realtime=False, simulated=sims)
+    finally:
+        sims.stop()
+    assert len(poses) == 2 and np.max(np.abs(poses[1] - poses[0])) == pytest.approx(0.001)

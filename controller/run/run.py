@@ -109,12 +109,16 @@ def run_job(job: Job, *, interface: str, channel: str, log_dir: str | Path, prog
     at its M0 and M6, and at its M1 if `optional_stop` or the job's `optional_stop`.
     """
     machine = job.machine
-    report = check_job(job, machine.home)                         # 1: before any bus is opened
+    # home as drives standing there report it (whole counts): where they usually are
+    home = None if machine.home is None else decode(machine, np.array([home_counts_of(machine)]))[0]
+    report = check_job(job, home)                                 # 1: before any bus is opened
     if not report.ok:
         raise RunRefused("; ".join(report.problems))
 
     def prepare(pose: np.ndarray, ring: Ring, write, stop) -> Prepared:
-        again = check_job(job, pose)                              # 3: from where the drives are
+        # 3: from where the drives are; at home to the count that is the check already made
+        # (the same job from the same pose: the same stream, bit for bit)
+        again = report if home is not None and np.array_equal(pose, home) else check_job(job, pose)
         if not again.ok:
             raise RunRefused("; ".join(again.problems))
         check = again.check
