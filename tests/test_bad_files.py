@@ -10,6 +10,7 @@ from conftest import MACHINE_FILE, PAPER_JOB_TEXT, ROOT, machine_text
 
 NO_CSP = ROOT / "tests" / "data" / "eds" / "no-csp.eds"
 IPOS = ROOT / "tests" / "data" / "eds" / "ipos-like.eds"
+EPOS4 = ROOT / "tests" / "data" / "eds" / "maxon-epos4-50-15.dcf"
 SLIDER_A = "slider_a: {node_id: 2, counts_per_meter: 100000000, following_error: 0.002, "
 
 CIRCLE = "  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10.0}\n"
@@ -191,6 +192,11 @@ MACHINE_CASES = [
                                                    "{node_id: 2, object: '0x6041:0', bit: 16}"},
      "0x6041:0", "outputs.spindle.object", r"0x6041:0: the outputs are 0x60FE:1 \(a drive's\) or 0x6200:1..254"),
     # the E-stop's ramp (issue 14)
+    ("a quick stop deceleration for a drive with units of its own", {"table:    {node_id": "table:    {node_id: 1, "
+                                                                     "counts_per_meter: 100000000, following_error: "
+                                                                     f"0.002, eds: {EPOS4}, quick_stop_deceleration: 5}}"},
+     "table:    {node_id", "drives.table.quick_stop_deceleration",
+     r"drive 1's EDS maxon-epos4-50-15.dcf gives accelerations in units of its own \(0x60AA\)"),
     ("a negative quick stop deceleration", {"slider_a: {node_id": SLIDER_A + "quick_stop_deceleration: -5}"},
      "slider_a: {node_id", "drives.slider_a.quick_stop_deceleration", r"must be > 0 m/s\^2, got -5"),
     ("a quick stop deceleration past 0x6085's range", {"slider_a: {node_id": SLIDER_A + "quick_stop_deceleration: 50}"},
@@ -331,6 +337,9 @@ def test_the_quick_stop_deceleration_is_the_joints_max_acceleration_unless_given
                                                           f"following_error: 0.002, eds: {IPOS}}}"}))
     machine = load_machine(path)
     assert [d.quick_stop_deceleration for d in machine.drives] == [5.0, 40.0, None]
+    path.write_text(machine_text(**{"table:    {node_id": "table:    {node_id: 1, counts_per_meter: 100000000, "
+                                                          f"following_error: 0.002, eds: {EPOS4}}}"}))
+    assert load_machine(path).drives[0].quick_stop_deceleration is None       # 0x60AA: the drive's own ramp
     assert [quick_stop_counts(d) for d in machine.drives] == [500_000_000, 4_000_000_000, None]
     assert machine.quick_stop_time == max(1.0 / 5.0, 2.0 / 40.0, 2.0 / 20.0)
 

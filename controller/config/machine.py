@@ -334,15 +334,22 @@ def quick_stop_counts(drive: Drive) -> int | None:
 
 
 def _quick_stop_deceleration(section: Section, joint: Joint, node_id: int, eds: str) -> float | None:
-    """`quick_stop_deceleration` (m/s^2, 0x6085), by default the joint's max_acceleration;
-    None where the drive has no 0x6085 and the machine file asks for none."""
-    has_object = edsfile.has(_object_dictionary(*_version(eds)), cia402.QUICK_STOP_DECELERATION)
+    """`quick_stop_deceleration` (m/s^2, 0x6085, written in counts/s^2), by default the joint's
+    max_acceleration; None (the drive's own ramp) where the drive has no 0x6085, or declares
+    accelerations in units of its own (0x60AA, e.g. maxon's rpm/s), and none is asked for."""
+    od = _object_dictionary(*_version(eds))
+    has_object = edsfile.has(od, cia402.QUICK_STOP_DECELERATION)
+    own_units = edsfile.has(od, cia402.SI_UNIT_ACCELERATION)
     if "quick_stop_deceleration" not in section:
-        return joint.max_acceleration if has_object else None
+        return joint.max_acceleration if has_object and not own_units else None
     deceleration = section.number("quick_stop_deceleration", above=0.0, unit="m/s^2")
     if not has_object:
         raise section.error("quick_stop_deceleration", f"drive {node_id}'s EDS {Path(eds).name} has no "
                             "quick stop deceleration (0x6085): the drive's own ramp is all an E-stop can use")
+    if own_units:
+        raise section.error("quick_stop_deceleration", f"drive {node_id}'s EDS {Path(eds).name} gives accelerations "
+                            "in units of its own (0x60AA), which the controller cannot convert m/s^2 to: leave "
+                            "the key out and set the drive's quick stop ramp (0x6085) with its own tools")
     return deceleration
 
 
