@@ -78,7 +78,6 @@ FOLLOWING_ERROR_WINDOW: Final =     Entry(0x6065, 0, 32)   # Following error win
 TARGET_POSITION: Final =            Entry(0x607A, 0, 32)   # Target position (counts)
 HOME_OFFSET: Final =                Entry(0x607C, 0, 32)   # Home offset (counts): position actual value at home
 QUICK_STOP_DECELERATION: Final =    Entry(0x6085, 0, 32)   # Quick stop deceleration (counts/s^2)
-SI_UNIT_ACCELERATION: Final =       Entry(0x60AA, 0, 32)   # SI unit acceleration: the drive's own units
 HOMING_METHOD: Final =              Entry(0x6098, 0, 8)    # Homing method (see HOMING_METHODS)
 HOMING_SPEED_SWITCH: Final =        Entry(0x6099, 1, 32)   # Homing speeds: during search for switch (counts/s)
 HOMING_SPEED_ZERO: Final =          Entry(0x6099, 2, 32)   # Homing speeds: during search for zero (counts/s)

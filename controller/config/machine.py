@@ -326,6 +326,11 @@ def _homing(section: Section, joint: Joint, node_id: int, eds: str) -> Homing | 
     return Homing(method, position, (speeds[0], speeds[1]), acceleration)
 
 
+#: A drive's own acceleration units (CiA 402 "SI unit acceleration"): the project's drive,
+#: in counts, has none, so it is not among `cia402`'s objects.
+SI_UNIT_ACCELERATION = cia402.Entry(0x60AA, 0, 32)
+
+
 def quick_stop_counts(drive: Drive) -> int | None:
     """The drive's quick stop deceleration in counts/s^2 (0x6085), None: the drive's own."""
     if drive.quick_stop_deceleration is None:
@@ -339,7 +344,7 @@ def _quick_stop_deceleration(section: Section, joint: Joint, node_id: int, eds: 
     accelerations in units of its own (0x60AA, e.g. maxon's rpm/s), and none is asked for."""
     od = _object_dictionary(*_version(eds))
     has_object = edsfile.has(od, cia402.QUICK_STOP_DECELERATION)
-    own_units = edsfile.has(od, cia402.SI_UNIT_ACCELERATION)
+    own_units = edsfile.has(od, SI_UNIT_ACCELERATION)
     if "quick_stop_deceleration" not in section:
         return joint.max_acceleration if has_object and not own_units else None
     deceleration = section.number("quick_stop_deceleration", above=0.0, unit="m/s^2")
