@@ -5,6 +5,7 @@ import re
 import pytest
 
 from orthoglide.cli.main import main
+from orthoglide.drivers import EDS_PATH
 
 from conftest import MACHINE_FILE, PAPER_JOB_TEXT, ROOT, machine_text
 
@@ -360,3 +361,21 @@ def test_wired_outputs_hold_the_motion_for_their_settle_time_at_the_events_that_
     holds = {e.kind: e.hold for e in job.path.events}
     assert holds["spindle_cw"] == 2.5 and holds["coolant_flood"] == 0.5 and holds["dwell"] == 1.0
     assert holds["spindle_speed"] == 0.0 and holds["coolant_off"] == 0.5 and holds["spindle_stop"] == 2.5
+
+
+def test_homing_a_drive_whose_eds_gives_units_of_its_own_is_refused(capsys, job_files, tmp_path):
+    """The project's drive with 0x60A9 added (as a Nanotec or maxon declares its velocity in
+    rpm): homing speeds and acceleration written in counts would be wrong numbers there."""
+    text = EDS_PATH.read_text()
+    nl = "\r\n" if "\r\n" in text else "\n"
+    own = tmp_path / "own-units.eds"
+    own.write_text(text + nl.join(["", "[60A9]", "ParameterName=SI unit velocity", "ObjectType=0x7",
+                                   "DataType=0x0007", "AccessType=rw", "DefaultValue=0x00B44700", "PDOMapping=0", ""]))
+    machine = machine_text(**{"table:    {node_id": f"table:    {{node_id: 1, counts_per_meter: 100000000, following_error: "
+                                                  f"0.002, eds: {own}, homing: {{method: 37, position: 0.0, "
+                                                  "speeds: [0.5, 0.05], acceleration: 4.0}}",
+                              "home:": "home: [0.0, 0.75, 0.75]\nhoming_order: [table]"})
+    path = job_files(PAPER_JOB_TEXT, machine)
+    code, err = run_plan(capsys, path)
+    check_error(code, err, path.parent / "machine.yaml", line_of(machine, "table:    {node_id"), "drives.table.homing",
+                r"drive 1's EDS own-units.eds gives speeds and accelerations in units of its own \(0x60A9\)")

@@ -297,6 +297,12 @@ def _fatal_status_mask(section: Section) -> int:
     return mask
 
 
+#: A drive's own velocity and acceleration units (CiA 402 "SI unit velocity / acceleration"):
+#: the project's drive, in counts, has neither, so they are not among `cia402`'s objects.
+SI_UNIT_VELOCITY = cia402.Entry(0x60A9, 0, 32)
+SI_UNIT_ACCELERATION = cia402.Entry(0x60AA, 0, 32)
+
+
 def _homing(section: Section, joint: Joint, node_id: int, eds: str) -> Homing | None:
     """`homing: absolute` (the default) or `{method, position, speeds, acceleration}`, each
     within the joint's travel and limits, on a drive whose EDS has homing mode."""
@@ -318,17 +324,18 @@ def _homing(section: Section, joint: Joint, node_id: int, eds: str) -> Homing | 
     speeds = h.vector("speeds", 2, check=lambda i, v: None if 0 < v <= joint.max_velocity else
                       f"item {i + 1} must be > 0 and at most max_velocity ({joint.max_velocity:g} m/s), got {v:g}")
     acceleration = h.number("acceleration", above=0.0, max=joint.max_acceleration, unit="m/s^2")
+    od = _object_dictionary(*_version(eds))
     try:
-        drive_homing.check_objects(_object_dictionary(*_version(eds)), node_id, Path(eds).name)
+        drive_homing.check_objects(od, node_id, Path(eds).name)
     except DriveError as exc:
         raise section.error("homing", f"drive {node_id} cannot home: {exc.detail}") from None
+    own = [f"0x{e.index:04X}" for e in (SI_UNIT_VELOCITY, SI_UNIT_ACCELERATION) if edsfile.has(od, e)]
+    if own:
+        raise section.error("homing", f"drive {node_id}'s EDS {Path(eds).name} gives speeds and accelerations in "
+                            f"units of its own ({', '.join(own)}), which the controller cannot convert m/s to (it "
+                            "writes 0x6099 and 0x609A in counts): home it with its own tools and give `homing: absolute`")
     h.done()
     return Homing(method, position, (speeds[0], speeds[1]), acceleration)
-
-
-#: A drive's own acceleration units (CiA 402 "SI unit acceleration"): the project's drive,
-#: in counts, has none, so it is not among `cia402`'s objects.
-SI_UNIT_ACCELERATION = cia402.Entry(0x60AA, 0, 32)
 
 
 def quick_stop_counts(drive: Drive) -> int | None:
