@@ -225,12 +225,17 @@ def test_bring_up_sets_the_quick_stop_ramp_where_the_drive_lets_it(benches):
     assert bench.sims.drives[1].node.sdo[0x6085].raw == 2_000_000
 
 
+def with_quick_stop_option(source: Path, code: int, path: Path) -> Path:
+    """A copy of an EDS whose read-only 0x605A (6 in both files used here) holds `code`, in the
+    source's own encoding (the iPOS-like file is cp1252)."""
+    text = source.read_bytes().decode("cp1252")
+    default = text.index("DefaultValue=6", text.index("[605A]"))
+    path.write_bytes((text[:default] + f"DefaultValue={code}" + text[default + len("DefaultValue=6"):]).encode("cp1252"))
+    return path
+
+
 def test_a_read_only_quick_stop_option_that_would_not_ramp_is_refused_before_any_write(benches, tmp_path):
-    coasting = tmp_path / "coasting.eds"          # the iPOS-like file with 0x605A = 0: disable drive, coast
-    text = IPOS.read_bytes().decode("cp1252")
-    start = text.index("[605A]")
-    default = text.index("DefaultValue=6", start)
-    coasting.write_bytes((text[:default] + "DefaultValue=0" + text[default + len("DefaultValue=6"):]).encode("cp1252"))
+    coasting = with_quick_stop_option(IPOS, 0, tmp_path / "coasting.eds")     # disable drive: it would coast
     bench = benches(coasting)
     with pytest.raises(DriveError, match=r"drive 1 .*quick stop option code \(0x605A, read-only\) is 0: an E-stop "
                                          r"would not decelerate on the quick stop ramp"):
@@ -240,11 +245,7 @@ def test_a_read_only_quick_stop_option_that_would_not_ramp_is_refused_before_any
 
 def test_a_drive_that_disables_after_its_quick_stop_ramp_is_accepted_and_ramps(benches, tmp_path):
     """Quick stop option code 2 (read-only): the drive ramps at 0x6085, then SWITCH ON DISABLED."""
-    ramping = tmp_path / "ramp-then-disable.eds"
-    text = Path(EDS_PATH).read_text()
-    start = text.index("[605A]")
-    default = text.index("DefaultValue=6", start)
-    ramping.write_text(text[:default] + "DefaultValue=2" + text[default + len("DefaultValue=6"):])
+    ramping = with_quick_stop_option(Path(EDS_PATH), 2, tmp_path / "ramp-then-disable.eds")
     bench = benches(ramping)
     group = bench.open_group(quick_stop_decelerations=[1_000_000, 1_000_000])
     start = group.bring_up()
