@@ -98,6 +98,11 @@ def _objects(outputs: Iterable[Output]) -> list[tuple[int, ds.Entry]]:
     return sorted({(o.node_id, o.entry) for o in outputs})
 
 
+def _bits(outputs: Iterable[Output], key: tuple[int, ds.Entry], on) -> int:
+    """The value of the object `key` (node, entry) with the bits of its outputs for which `on(output)`."""
+    return sum(1 << o.bit for o in outputs if (o.node_id, o.entry) == key and on(o))
+
+
 def event_writes(outputs: Sequence[Output], kinds: Sequence[str]) -> list[tuple[can.Message, ...]]:
     """For each event of a job, in order, the writes it makes (none where it changes no wired
     object): every object's whole value follows from all signals so far, all off at the start."""
@@ -109,7 +114,7 @@ def event_writes(outputs: Sequence[Output], kinds: Sequence[str]) -> list[tuple[
             state[signal] = on
         changed = []
         for key in values:
-            value = sum(1 << o.bit for o in outputs if (o.node_id, o.entry) == key and state[o.signal])
+            value = _bits(outputs, key, lambda o: state[o.signal])
             if value != values[key]:
                 values[key] = value
                 changed.append(download_frame(key[0], key[1], value))
@@ -179,7 +184,7 @@ class OutputNodes:
             if entry == DIGITAL_OUTPUTS:
                 if node_id not in self._drives:
                     raise OutputError(node_id, f"0x60FE:1 is a drive's, and node {node_id} is no drive")
-                mask = sum(1 << o.bit for o in self.outputs if (o.node_id, o.entry) == (node_id, entry))
+                mask = _bits(self.outputs, (node_id, entry), lambda o: True)
                 self._write(node_id, DIGITAL_OUTPUTS_MASK, self._read(node_id, DIGITAL_OUTPUTS_MASK) | mask)
                 continue
             device = self._read(node_id, ds.DEVICE_TYPE)
