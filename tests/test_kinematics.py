@@ -209,3 +209,26 @@ def test_singularity_distances_are_unsigned_sines_and_cosines_in_every_working_m
     np.testing.assert_allclose(parallel, np.abs(cross), atol=1e-12)
     np.testing.assert_allclose(serial, np.minimum(np.abs(e_a @ g.slider_a_axis), np.abs(e_b @ g.slider_b_axis)),
                                atol=1e-12)
+
+
+@pytest.mark.parametrize("with_table", [True, False])
+def test_closed_pose_indices_are_inverse_then_pose_indices_in_one_pass(with_table):
+    """The planner's one-pass evaluation gives the joints and indices of `inverse` then `pose_indices`,
+    broadcast as the grid search broadcasts (points x table positions), unreachable poses NaN."""
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        g = random_geometry(rng)
+        r_c = rng.uniform(-1.5, 1.5, (60, 1, 2))
+        rho1 = rng.uniform(-1.0, 1.0, (1, 7))
+        rho, k, w, parallel, serial = kin.closed_pose_indices(g, r_c, rho1, with_table=with_table)
+        expected_rho = kin.inverse(g, np.broadcast_to(r_c, (60, 7, 2)), np.broadcast_to(rho1, (60, 7)))
+        assert rho.shape == (60, 7, 3)
+        np.testing.assert_array_equal(rho, expected_rho)
+        reachable = np.all(np.isfinite(rho), axis=-1)
+        assert 0 < reachable.sum() < reachable.size                  # both kinds of pose are in the sample
+        expected = kin.pose_indices(g, np.broadcast_to(r_c, (60, 7, 2))[reachable], rho[reachable],
+                                    with_table=with_table)
+        amplified = 1e-13 * expected[0]          # rounding grows with kappa towards a singularity
+        for got, want in zip((k, w, parallel, serial), expected):
+            np.testing.assert_array_less(np.abs(got[reachable] - want), amplified * (1 + np.abs(want)))
+        assert not np.any(np.isfinite(k[~reachable]))

@@ -51,37 +51,50 @@ class Geometry:
     working_mode: tuple[int, int] = (1, 1)
 
 
-def _normal(axis: np.ndarray) -> np.ndarray:
-    """The axis turned by +90 degrees."""
-    return np.array([-axis[1], axis[0]])
-
-
 def tool_in_fixed_frame(geometry: Geometry, r_c: np.ndarray, rho1: np.ndarray) -> np.ndarray:
     """C_F = t0 + rho1 u_t + r_c for points r_c (N, 2) and table positions rho1 (N,)."""
     return geometry.table_origin + np.asarray(rho1)[..., None] * geometry.table_axis + r_c
 
 
-def slider_inverse(geometry: Geometry, c_fixed: np.ndarray) -> np.ndarray:
-    """Slider positions (N, 2) that put the links' common end at C_F; NaN where out of reach."""
-    rows = []
+def _closed_links(geometry: Geometry, r_c: np.ndarray, rho1: np.ndarray) -> tuple[tuple[np.ndarray, ...], ...]:
+    """For each slider, (rho_i, w_x, w_y) with w = C_F - its origin, for C at r_c on the table
+    at rho1 (NaN rho_i where out of reach): elementwise on the components, several times
+    faster than products of (..., 2) arrays, and what the planner's searches run on."""
+    rho1, r_c = np.asarray(rho1, dtype=float), np.asarray(r_c, dtype=float)
+    ut, t0 = geometry.table_axis, geometry.table_origin
+    cx = float(t0[0]) + rho1 * float(ut[0]) + r_c[..., 0]
+    cy = float(t0[1]) + rho1 * float(ut[1]) + r_c[..., 1]
+    out = []
     for origin, axis, length, sigma in (
         (geometry.slider_a_origin, geometry.slider_a_axis, geometry.link_a, geometry.working_mode[0]),
         (geometry.slider_b_origin, geometry.slider_b_axis, geometry.link_b, geometry.working_mode[1]),
     ):
-        w = c_fixed - origin
-        foot = w @ axis
-        offset = w @ _normal(axis)
+        wx, wy = cx - float(origin[0]), cy - float(origin[1])
+        ax, ay = float(axis[0]), float(axis[1])
+        offset = wy * ax - wx * ay                          # w . (the axis turned by +90 degrees)
         with np.errstate(invalid="ignore"):
-            rows.append(foot + sigma * np.sqrt(length * length - offset * offset))
-    return np.stack(rows, axis=-1)
+            out.append((wx * ax + wy * ay + sigma * np.sqrt(length * length - offset * offset), wx, wy))
+    return tuple(out)
 
 
 def inverse(geometry: Geometry, r_c: np.ndarray, rho1: np.ndarray) -> np.ndarray:
     """Joint positions (N, 3) for C at r_c in the table frame with the table at rho1."""
-    rho1 = np.asarray(rho1, dtype=float)
-    sliders = slider_inverse(geometry, tool_in_fixed_frame(geometry, r_c, rho1))
-    table = np.broadcast_to(rho1[..., None], sliders.shape[:-1] + (1,))
-    return np.concatenate([table, sliders], axis=-1)
+    (rho2, _, _), (rho3, _, _) = _closed_links(geometry, r_c, rho1)
+    return np.stack([np.broadcast_to(np.asarray(rho1, dtype=float), rho2.shape), rho2, rho3], axis=-1)
+
+
+def closed_pose_indices(geometry: Geometry, r_c: np.ndarray, rho1: np.ndarray, *, with_table: bool = True,
+                        manipulability: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None,
+                                                              np.ndarray, np.ndarray]:
+    """(rho, kappa, w, parallel, serial) of C at r_c with the table at rho1, the sliders closed
+    by inverse kinematics: `inverse` then `pose_indices` in one pass, the link vectors taken
+    from the closure itself; what the per-point search evaluates millions of times."""
+    (rho2, wax, way), (rho3, wbx, wby) = _closed_links(geometry, r_c, rho1)
+    ua, ub, la, lb = geometry.slider_a_axis, geometry.slider_b_axis, geometry.link_a, geometry.link_b
+    ea0, ea1 = (wax - rho2 * float(ua[0])) / la, (way - rho2 * float(ua[1])) / la
+    eb0, eb1 = (wbx - rho3 * float(ub[0])) / lb, (wby - rho3 * float(ub[1])) / lb
+    rho = np.stack([np.broadcast_to(np.asarray(rho1, dtype=float), rho2.shape), rho2, rho3], axis=-1)
+    return (rho, *_link_indices(geometry, ea0, ea1, eb0, eb1, with_table, manipulability))
 
 
 def _slider_points(geometry: Geometry, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -147,18 +160,11 @@ def condition_number(jac: np.ndarray) -> np.ndarray:
     return _kappa_of_rows(p, q, r)
 
 
-def _scaled_jacobian_rows(geometry: Geometry, e_a: np.ndarray, e_b: np.ndarray) -> tuple[np.ndarray, ...]:
-    """The six entries of det(A_m) J = adj(A_m) B_m, computed elementwise (no 2x3 products)."""
-    ta, tb = e_a @ geometry.table_axis, e_b @ geometry.table_axis
-    sa, sb = e_a @ geometry.slider_a_axis, e_b @ geometry.slider_b_axis
-    return (e_a[..., 1] * tb - e_b[..., 1] * ta, e_b[..., 1] * sa, -e_a[..., 1] * sb,
-            e_b[..., 0] * ta - e_a[..., 0] * tb, -e_b[..., 0] * sa, e_a[..., 0] * sb)
-
-
 def _kappa_of_rows(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
     """kappa from the entries of the 2x2 Gram matrix [[p, q], [q, r]] = M M^T."""
     mean = 0.5 * (p + r)
-    spread = np.hypot(0.5 * (p - r), q)
+    half = 0.5 * (p - r)
+    spread = np.sqrt(half * half + q * q)          # not np.hypot: many times slower, and no overflow here
     with np.errstate(divide="ignore", invalid="ignore"):
         lam_max = mean + spread
         lam_min = (p * r - q * q) / lam_max
@@ -182,23 +188,32 @@ def pose_indices(geometry: Geometry, r_c: np.ndarray, rho: np.ndarray, *, with_t
                  manipulability: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
     """(kappa, w, parallel, serial) from one evaluation of the links (w is None unless asked for)."""
     e_a, e_b = link_vectors(geometry, r_c, rho)
-    p, q, r = _scaled_gram(geometry, e_a, e_b, with_table)
-    det = e_a[..., 0] * e_b[..., 1] - e_a[..., 1] * e_b[..., 0]
-    serial = np.minimum(np.abs(e_a @ geometry.slider_a_axis), np.abs(e_b @ geometry.slider_b_axis))
-    w = _manipulability_of(p, q, r, det) if manipulability else None
-    return _kappa_of_rows(p, q, r), w, np.abs(det), serial
+    return _link_indices(geometry, e_a[..., 0], e_a[..., 1], e_b[..., 0], e_b[..., 1], with_table, manipulability)
 
 
-def _scaled_gram(geometry: Geometry, e_a: np.ndarray, e_b: np.ndarray,
-                 with_table: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(p, q, r): the Gram matrix [[p, q], [q, r]] = M M^T of M = det(A_m) J (or of its sliders' part)."""
-    m00, m01, m02, m10, m11, m12 = _scaled_jacobian_rows(geometry, e_a, e_b)
+def _link_indices(geometry: Geometry, ea0, ea1, eb0, eb1, with_table: bool,
+                  manipulability: bool) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
+    """(kappa, w, parallel, serial) from the links' unit vectors, by components.
+
+    kappa is taken of M = det(A_m) J = adj(A_m) B_m (kappa is scale invariant), whose six
+    entries need no division and stay finite up to the parallel singularity, from its Gram
+    matrix [[p, q], [q, r]] = M M^T (of the sliders' part alone when the table is held).
+    """
+    ut, ua, ub = geometry.table_axis, geometry.slider_a_axis, geometry.slider_b_axis
+    sa = ea0 * float(ua[0]) + ea1 * float(ua[1])
+    sb = eb0 * float(ub[0]) + eb1 * float(ub[1])
+    m01, m02, m11, m12 = eb1 * sa, -ea1 * sb, -eb0 * sa, ea0 * sb
     p = m01 * m01 + m02 * m02
     r = m11 * m11 + m12 * m12
     q = m01 * m11 + m02 * m12
     if with_table:
+        ta = ea0 * float(ut[0]) + ea1 * float(ut[1])
+        tb = eb0 * float(ut[0]) + eb1 * float(ut[1])
+        m00, m10 = ea1 * tb - eb1 * ta, eb0 * ta - ea0 * tb
         p, r, q = p + m00 * m00, r + m10 * m10, q + m00 * m10
-    return p, q, r
+    det = ea0 * eb1 - ea1 * eb0
+    w = _manipulability_of(p, q, r, det) if manipulability else None
+    return _kappa_of_rows(p, q, r), w, np.abs(det), np.minimum(np.abs(sa), np.abs(sb))
 
 
 def manipulability(geometry: Geometry, r_c: np.ndarray, rho: np.ndarray, *, with_table: bool = True) -> np.ndarray:

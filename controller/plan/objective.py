@@ -28,8 +28,23 @@ KAPPA = Objective("kappa")
 def cost(objective: Objective, machine: Machine, xy: np.ndarray, rho: np.ndarray,
          *, with_table: bool = True) -> np.ndarray:
     """The objective's cost of poses (xy, rho) (..., 2), (..., 3); +inf where not admissible."""
-    k, w, parallel, serial = kin.pose_indices(machine.geometry, xy, rho, with_table=with_table,
-                                              manipulability=objective.name == "manipulability")
+    indices = kin.pose_indices(machine.geometry, xy, rho, with_table=with_table,
+                               manipulability=objective.name == "manipulability")
+    return cost_of_indices(objective, machine, rho, *indices)
+
+
+def closed_cost(objective: Objective, machine: Machine, xy: np.ndarray, rho1: np.ndarray,
+                *, with_table: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(`cost`, rho) of the poses with the table at rho1 and the sliders closed by inverse
+    kinematics: the same numbers in one pass (`kin.closed_pose_indices`)."""
+    rho, *indices = kin.closed_pose_indices(machine.geometry, xy, rho1, with_table=with_table,
+                                            manipulability=objective.name == "manipulability")
+    return cost_of_indices(objective, machine, rho, *indices), rho
+
+
+def cost_of_indices(objective: Objective, machine: Machine, rho: np.ndarray, k: np.ndarray, w, parallel: np.ndarray,
+                    serial: np.ndarray) -> np.ndarray:
+    """The objective's cost from a pose's joints and indices (`kin.pose_indices`); +inf where not admissible."""
     ok = admissible(machine, rho, parallel, serial) & np.isfinite(k)
     if objective.name == "kappa":
         value = k

@@ -22,7 +22,7 @@ import numpy as np
 from orthoglide.model import kinematics as kin
 from orthoglide.config.job import Objective
 from orthoglide.config.machine import Machine
-from orthoglide.plan.objective import KAPPA, cost
+from orthoglide.plan.objective import KAPPA, closed_cost
 
 GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 WINDOW_KNOTS = 256          # `global`'s receding window: about 23 s of path on the shipped machine
@@ -38,8 +38,7 @@ def admissible_cost(machine: Machine, xy: np.ndarray, rho1: np.ndarray, objectiv
     +inf where not admissible: C out of reach, a joint outside its soft limits, or the pose
     closer than `singularity_margin` to either kind of singularity.
     """
-    rho = kin.inverse(machine.geometry, xy, rho1)
-    return cost(objective, machine, xy, rho, with_table=with_table), rho
+    return closed_cost(objective, machine, xy, rho1, with_table=with_table)
 
 
 def per_point_optimum(machine: Machine, xy: np.ndarray, objective: Objective = KAPPA, grid_points: int = 64,

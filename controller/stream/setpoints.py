@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 from ruckig import InputParameter, Ruckig, RuckigError, Synchronization, Trajectory
@@ -96,9 +97,8 @@ class Follower:
         return self.trajectory
 
     def sample(self, trajectory: Trajectory, times: np.ndarray, out_p, out_v, out_a) -> None:
-        for k, t in enumerate(times):
-            p, v, a = trajectory.at_time(t)
-            out_p[k], out_v[k], out_a[k] = p, v, a
+        states = np.array([trajectory.at_time(t) for t in times.tolist()])      # (n, 3: p v a, 3)
+        out_p[:], out_v[:], out_a[:] = states[:, 0], states[:, 1], states[:, 2]
 
 
 def rates(rho: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -138,6 +138,7 @@ class Tracker:
         self.every = int(round(machine.motion.waypoint_interval / self.cycle))
         self.count = count                       # the plan's samples
         self.state: tuple | None = None          # (p, v, a) at the last row given
+        self.segment_times: dict[int, list[float]] = {}
 
     def waypoint(self, i: int) -> int:
         """The first waypoint at or after sample i: every `every`-th sample, and the last."""
@@ -155,33 +156,49 @@ class Tracker:
             velocity[0] = acceleration[0] = 0.0
         if plan.first + len(plan.t) == self.count:
             velocity[-1] = acceleration[-1] = 0.0
-        p, v, a = (np.empty((stop - first, 3)) for _ in range(3))
         if first == 0:
             row = -plan.first
             self.state = (plan.rho[row].tolist(), velocity[row].tolist(), acceleration[row].tolist())
-            p[0], v[0], a[0] = self.state
+            flat = list(chain.from_iterable(self.state))
+        else:
+            flat = []
         start = first - 1 if first > 0 else 0
-        while start < stop - 1:
-            end = self.waypoint(start + 1)
-            row = end - plan.first
+        ends = []
+        while (ends[-1] if ends else start) < stop - 1:
+            ends.append(self.waypoint((ends[-1] if ends else start) + 1))
+        rows = np.array(ends) - plan.first
+        targets = np.stack([plan.rho[rows], velocity[rows], acceleration[rows]], axis=1).tolist()
+        lows, highs = [j.min for j in self.machine.joints], [j.max for j in self.machine.joints]
+        move, limit, keep = self.follower.move, 1 + 1e-9, flat.extend
+        for end, target in zip(ends, targets):
             duration = (end - start) * self.cycle
-            at = plan.t[start - plan.first]
-            target = (plan.rho[row].tolist(), velocity[row].tolist(), acceleration[row].tolist())
             try:
-                trajectory = self.follower.move(self.state, target, duration)
+                trajectory = move(self.state, target, duration)
             except RuckigError as exc:
-                raise Stretched(f"segment at t = {at:.4f} s: {exc}", 1.01) from None
-            if trajectory.duration > duration * (1 + 1e-9) + 1e-12:
-                raise Stretched(f"segment at t = {at:.4f} s stretched from {duration:.4f} to "
+                raise Stretched(f"segment at t = {plan.t[start - plan.first]:.4f} s: {exc}", 1.01) from None
+            if trajectory.duration > duration * limit + 1e-12:
+                raise Stretched(f"segment at t = {plan.t[start - plan.first]:.4f} s stretched from {duration:.4f} to "
                                 f"{trajectory.duration:.4f} s", stretch_scale(trajectory.duration / duration))
-            _keep_in_travel(trajectory, self.machine, at)
-            out = slice(start + 1 - first, end + 1 - first)
-            self.follower.sample(trajectory, self.cycle * np.arange(1, end - start + 1), p[out], v[out], a[out])
+            for extrema, low, high in zip(trajectory.position_extrema, lows, highs):
+                if extrema.min < low or extrema.max > high:
+                    _keep_in_travel(trajectory, self.machine, float(plan.t[start - plan.first]))
+            states = list(map(trajectory.at_time, self._times(end - start)))
+            keep(chain.from_iterable(chain.from_iterable(states)))
             # the next segment starts from where this one really ended (Ruckig may land a few
             # nanometres off its target; starting from the target would put a step in the stream)
-            self.state = tuple(trajectory.at_time(duration))
+            self.state = states[-1]
             start = end
+        # rows of (p, v, a) x 3 axes, as three (rows, 3) arrays
+        p, v, a = np.fromiter(flat, float, len(flat)).reshape(-1, 3, 3).transpose(1, 0, 2).copy()
         return p, v, a
+
+    def _times(self, cycles: int) -> list[float]:
+        """The sampling times of a segment of `cycles` cycles, from one cycle to its end."""
+        times = self.segment_times.get(cycles)
+        if times is None:
+            # the last is the segment's duration to the bit, (end - start) * cycle as `rows` has it
+            times = self.segment_times[cycles] = [k * self.cycle for k in range(1, cycles + 1)]
+        return times
 
 
 def stretch_scale(ratio: float) -> float:
