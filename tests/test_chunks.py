@@ -1,6 +1,7 @@
 """The stream in chunks: the same rows as the whole job, the same digests twice, seams validated."""
 
 import dataclasses
+import multiprocessing
 
 import numpy as np
 import pytest
@@ -8,10 +9,11 @@ import pytest
 from orthoglide.config.job import load_job
 from orthoglide.model import kinematics as kin
 from orthoglide.plan import redundancy
-from orthoglide.plan.planner import plan_job, schedule_job
+from orthoglide.plan.planner import PlanError, plan_job, schedule_job
 from orthoglide.run.checks import checked_stream, slowed_stream
 from orthoglide.stream import chunks as ch
 from orthoglide.stream import setpoints as sp
+from orthoglide.stream.ahead import windows_ahead
 from orthoglide.stream.rate import reserved
 from orthoglide.stream.validate import StreamValidator, validate
 
@@ -108,3 +110,54 @@ def test_global_in_receding_windows_is_within_1e_3_of_the_whole_job(job_files, t
     assert np.max(np.abs(np.diff(spline.control, 2))) / dt ** 2 <= joint.max_acceleration * (1 + 1e-9)
     assert np.all(spline.control >= joint.soft_min - 1e-12) and np.all(spline.control <= joint.soft_max + 1e-12)
     assert spline.control[-1] == spline.control[-2] == spline.control[-3]      # at rest at the end
+
+
+def _same_windows(ours, theirs):
+    assert [(w.first, w.stop, w.plan.first) for w in ours] == [(w.first, w.stop, w.plan.first) for w in theirs]
+    for a, b in zip(ours, theirs):
+        for name in ("t", "xy", "rho", "kappa", "on_limit", "manipulability"):
+            assert np.array_equal(getattr(a.plan, name), getattr(b.plan, name)), name
+        assert (a.plan.assembly, a.plan.notes, a.plan.events, a.plan.strategy) == \
+            (b.plan.assembly, b.plan.notes, b.plan.events, b.plan.strategy)
+        assert a.plan.blended is b.plan.blended
+
+
+@pytest.mark.parametrize("strategy", ["optimal", "global"])
+def test_windows_planned_in_a_child_process_are_the_in_process_ones_bit_for_bit(job, strategy):
+    schedule = schedule_job(job, strategy)
+    ahead = []
+    for window in windows_ahead(schedule, 0.7, child=True):
+        if not ahead:
+            assert [p.name for p in multiprocessing.active_children()] == ["planner"]
+        ahead.append(window)
+    assert len(ahead) > 10
+    _same_windows(ahead, list(ch.windows(schedule, 0.7)))
+    assert multiprocessing.active_children() == []             # the planner is gone
+
+
+def test_a_plan_refused_in_the_child_is_refused_at_the_same_window(job_files):
+    """With the table held at 0, slider_a leaves its travel 6.1 s into the circle: every window
+    before that, then its PlanError."""
+    job = load_job(job_files("machine: machine.yaml\nstrategy: fixed\ninitial_table_position: 0.0\n"
+                             "path:\n  - circle: {centre: [0.1, 0.55], diameter: 0.8, duration: 10.0}\n"))
+    schedule = schedule_job(job)
+    made = []
+    with pytest.raises(PlanError) as in_process:
+        for window in ch.windows(schedule, 0.5):
+            made.append(window.first)
+    got = []
+    with pytest.raises(PlanError) as in_child:
+        for window in windows_ahead(schedule, 0.5, child=True):
+            got.append(window.first)
+    assert got == made and len(made) > 3
+    assert str(in_child.value) == str(in_process.value)
+    assert multiprocessing.active_children() == []
+
+
+def test_the_first_pass_stops_its_planner_when_the_follower_gives_up(job):
+    """Leaving the loop early (a refusal downstream, Ctrl-C) ends the child at once."""
+    windows = windows_ahead(schedule_job(job), 0.5, child=True)
+    next(windows)
+    assert len(multiprocessing.active_children()) == 1
+    windows.close()
+    assert multiprocessing.active_children() == []

@@ -27,6 +27,7 @@ from orthoglide.model.differences import ORDERS, UNITS, differences
 from orthoglide.plan.planner import Plan, PlanError, plan_job, schedule_job
 from orthoglide.stream import chunks as ch
 from orthoglide.stream import setpoints as sp
+from orthoglide.stream.ahead import windows_ahead
 from orthoglide.stream.rate import RateLimits, ramp_duration, rate_limits, reserved
 from orthoglide.stream.validate import StreamReport
 
@@ -189,7 +190,7 @@ def checked_stream(job: Job, start_pose: np.ndarray | None, *, keep: bool = Fals
         followed: sp.SetpointError | None = None     # a segment that cannot be followed: first in the whole job
         refused: sp.SetpointError | None = None      # the approach or the validation: after every segment
         kept, firsts, digests, first_targets, first_pose, last = [], [], [], None, None, None
-        for window in ch.windows(schedule, seconds):
+        for window in windows_ahead(schedule, seconds):
             if figures is not None and scale == 1.0:
                 figures.add(window)
                 figures.schedule = schedule
