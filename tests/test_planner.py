@@ -274,3 +274,23 @@ def test_path_optimum_catches_a_jump_to_another_basin_wherever_it_falls_between_
         piece = slice(jump - offset, jump - offset + 2 * every + 1)
         tracked = redundancy.path_optimum(machine, xy[piece])
         np.testing.assert_allclose(tracked, full[piece], rtol=0, atol=1e-6, err_msg=f"jump after point {offset}")
+
+
+def test_the_basin_search_finds_golden_sections_minimum_with_newton_where_the_cost_is_smooth():
+    """Three brackets: a smooth minimum (Newton ends it, to 1e-9 m), a minimum on an edge of the
+    admissible set (+inf below it) and a kink (Newton cannot converge on either: golden section
+    goes on), each the minimum that golden section alone finds, or better."""
+    centres = np.array([0.3, -0.2, 0.1])
+
+    def cost(which, x):
+        c, kind = np.tile(centres[which], len(x) // len(which)), np.tile(which, len(x) // len(which))
+        d = x - c
+        with np.errstate(invalid="ignore"):
+            return np.select([kind == 0, kind == 1], [2 + d * d + 0.3 * d ** 3, np.where(d >= 0, 2 + d, np.inf)],
+                             2 + np.abs(d))
+
+    low, high = centres - 0.03, centres + 0.025
+    x, value = redundancy._basin_minima(cost, low, high, 40)
+    golden_x, golden_value, _, _ = redundancy._golden(lambda x: cost(np.arange(3), x), low, high, 40)
+    assert np.all(value <= golden_value) and np.all(np.abs(x - centres) < 1e-9)
+    assert abs(golden_x[0] - centres[0]) > abs(x[0] - centres[0])        # Newton's is the finer

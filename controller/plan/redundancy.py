@@ -46,8 +46,9 @@ def per_point_optimum(machine: Machine, xy: np.ndarray, objective: Objective = K
     """The table position of least cost for each path point (N,), NaN where none is admissible.
 
     A grid over the table's soft limits (its ends a hair inside, where the weighted
-    cost is finite) finds every basin of the cost at once: golden-section search then
-    refines each of the grid's local minima to ~1e-10 m, all points and basins together.
+    cost is finite) finds every basin of the cost at once: golden-section search and
+    Newton's method (`_basin_minima`) then refine each of the grid's local minima to 1e-9 m
+    or better, all points and basins together.
     A minimum may also sit on an edge of the admissible set (a singularity margin, a
     slider's end: where 1/w and the weighted cost often have theirs): wherever
     admissibility changes between neighbouring grid points, bisection finds the edge and
@@ -67,8 +68,11 @@ def per_point_optimum(machine: Machine, xy: np.ndarray, objective: Objective = K
     point, cell = np.nonzero(np.isfinite(k) & (k <= padded[:, :-2]) & (k <= padded[:, 2:]))
     _keep_best(point, grid[cell], k[point, cell], best_x, best_k)
     step = grid[1] - grid[0]
-    x, value = _golden(lambda x: admissible_cost(machine, xy[point], x, objective)[0],
-                       np.maximum(grid[cell] - step, table.soft_min), np.minimum(grid[cell] + step, table.soft_max), iterations)
+    at = xy[point]
+    x, value = _basin_minima(lambda which, x: admissible_cost(machine, np.tile(at[which], (len(x) // len(which), 1)),
+                                                              x, objective)[0],
+                             np.maximum(grid[cell] - step, table.soft_min), np.minimum(grid[cell] + step, table.soft_max),
+                             iterations)
     _keep_best(point, x, value, best_x, best_k)
     point, cell = np.nonzero(np.isfinite(k[:, 1:]) != np.isfinite(k[:, :-1]))
     x, value = _edges(lambda x: admissible_cost(machine, xy[point], x, objective)[0], grid, np.isfinite(k[point, cell]),
@@ -175,8 +179,34 @@ def _newton(f, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return x, cost, converged
 
 
-def _golden(f, low: np.ndarray, high: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
-    """Golden-section search of each bracket [low, high] at once; the best point seen in each."""
+GOLDEN_BEFORE_NEWTON = 12  # golden steps that bring a bracket of two grid cells (64 mm) to 0.2 mm
+
+
+def _basin_minima(f, low: np.ndarray, high: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """The minimum in each bracket as `iterations` golden-section steps find it, in far fewer calls
+    of `f(which, x)` (the cost at brackets `which`; a call costs mostly its own overhead here,
+    a few hundred points): golden steps until the brackets are small, then Newton's method from
+    each one's best point, which converges in two or three steps where the cost is smooth; the
+    brackets where it does not (an edge of the admissible set nearby, a step out of the
+    bracket) go on by golden section to the end. A converged Newton point inside the bracket
+    and no worse than its best point is the minimum golden section closes in on, found to
+    1e-9 m and better."""
+    every = np.arange(len(low))
+    x, value, low, high = _golden(lambda x: f(every, x), low, high, GOLDEN_BEFORE_NEWTON)
+    found, cost, ok = _newton(f, x)
+    ok &= (cost <= value) & (found >= low) & (found <= high)
+    x[ok], value[ok] = found[ok], cost[ok]
+    rest = np.flatnonzero(~ok)
+    if len(rest) and iterations > GOLDEN_BEFORE_NEWTON:
+        more, more_value, _, _ = _golden(lambda x: f(rest, x), low[rest], high[rest], iterations - GOLDEN_BEFORE_NEWTON)
+        better = more_value < value[rest]
+        x[rest[better]], value[rest[better]] = more[better], more_value[better]
+    return x, value
+
+
+def _golden(f, low: np.ndarray, high: np.ndarray, iterations: int) -> tuple[np.ndarray, ...]:
+    """Golden-section search of each bracket [low, high] at once; the best point seen in each,
+    its cost, and the brackets left."""
     best_x, best_f = low.copy(), np.full(len(low), np.inf)
 
     def evaluate(x: np.ndarray) -> np.ndarray:
@@ -196,7 +226,7 @@ def _golden(f, low: np.ndarray, high: np.ndarray, iterations: int) -> tuple[np.n
         f_new = evaluate(x_new)
         x1, x2, f1, f2 = (np.where(left, x_new, x2), np.where(left, x1, x_new),
                           np.where(left, f_new, f2), np.where(left, f1, f_new))
-    return best_x, best_f
+    return best_x, best_f, low, high
 
 
 def _edges(f, grid: np.ndarray, left_admissible: np.ndarray, cell: np.ndarray,
