@@ -47,7 +47,7 @@ def per_point_optimum(machine: Machine, xy: np.ndarray, objective: Objective = K
 
     A grid over the table's soft limits (its ends a hair inside, where the weighted
     cost is finite) finds every basin of the cost at once: golden-section search and
-    Newton's method (`_basin_minima`) then refine each of the grid's local minima to 1e-9 m
+    Newton's method (`_basin_minima`) then refine each of the grid's local minima to 1e-10 m
     or better, all points and basins together.
     A minimum may also sit on an edge of the admissible set (a singularity margin, a
     slider's end: where 1/w and the weighted cost often have theirs): wherever
@@ -91,7 +91,8 @@ def path_optimum(machine: Machine, xy: np.ndarray, objective: Objective = KAPPA,
     Every `anchor_every`-th point (and the last) gets the full global search, all of a
     chunk's anchors in one call (the search's cost is mostly per call, not per point).
     Between two anchors the optimum moves little, so each point in between is refined by
-    Newton's method from the anchors' optima interpolated; where it converges to an
+    Newton's method from the anchors' optima interpolated (first a third and two thirds
+    into the gap along a line, then the others along the cubic through those four); where it converges to an
     interior minimum that is, at that point, no worse than either anchor's own optimum,
     that is the point's optimum (the basin of the global optimum at both ends). Wherever
     it does not converge, ends worse, or the minimum sits on an edge of the admissible set
@@ -99,8 +100,8 @@ def path_optimum(machine: Machine, xy: np.ndarray, objective: Objective = KAPPA,
     the optimum to another basin between two anchors is one (a test, at every place in a
     gap). What stays assumed: no better basin appears and vanishes again between two
     anchors (32 points: 32 ms of path at the 1 ms cycle). Memory is bounded by `chunk`
-    points at a time, whatever the path's length. A point's result depends only on the
-    anchors on either side: a run over a piece of a path that starts on an anchor and
+    points at a time, whatever the path's length. A point's result depends only on its
+    gap, between the anchors on either side: a run over a piece of a path that starts on an anchor and
     ends on one gives the whole run's results there, bit for bit.
     """
     count = len(xy)
@@ -116,41 +117,81 @@ def _path_chunk(machine: Machine, xy: np.ndarray, objective: Objective, every: i
     anchors = np.unique(np.r_[np.arange(0, count, every), count - 1])
     best = np.full(count, np.nan)
     best[anchors] = per_point_optimum(machine, xy[anchors], objective)
-    inner = np.setdiff1d(np.arange(count), anchors)
-    if len(inner) == 0:
-        return best
-    gap = np.searchsorted(anchors, inner) - 1                 # the anchors on either side: gap, gap + 1
-    points = xy[inner]
+    # a third and two thirds into each gap from the anchors' optima joined by a line, then the
+    # rest of the gap from the cubic through its anchors and those two: within a few nanometres
+    # of the optimum where the path is smooth, so that one Newton step ends there
+    length = np.diff(anchors)
+    long = np.flatnonzero(length >= 6)
+    nodes = anchors[long][:, None] + np.round(length[long][:, None] * np.array([1 / 3, 2 / 3])).astype(int)
+    if len(nodes):
+        _refine(machine, xy, objective, anchors, best, nodes.ravel(), _line(anchors, best, nodes.ravel()))
+    inner = np.setdiff1d(np.arange(count), np.r_[anchors, nodes.ravel()])
+    if len(inner):
+        guess = _line(anchors, best, inner)
+        gap = np.searchsorted(anchors, inner) - 1
+        node_of_gap = np.full(len(length), -1)
+        node_of_gap[long] = np.arange(len(long))
+        cubic = node_of_gap[gap] >= 0
+        gap = gap[cubic]
+        at = np.column_stack([anchors[gap], nodes[node_of_gap[gap]], anchors[gap + 1]])
+        guess[cubic] = _lagrange(at, best[at], inner[cubic])
+        _refine(machine, xy, objective, anchors, best, inner, guess)
+    return best
+
+
+def _line(anchors: np.ndarray, best: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The optima of the anchors on either side of each point joined by a line, at the point."""
+    gap = np.searchsorted(anchors, points) - 1
+    left, right = anchors[gap], anchors[gap + 1]
+    return best[left] + (points - left) / (right - left) * (best[right] - best[left])
+
+
+def _lagrange(at: np.ndarray, values: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The cubic through (at[i, j], values[i, j]), j = 0..3, at points[i]."""
+    out = np.zeros(len(points))
+    for j in range(4):
+        weight = np.ones(len(points))
+        for m in range(4):
+            if m != j:
+                weight *= (points - at[:, m]) / (at[:, j] - at[:, m])
+        out += weight * values[:, j]
+    return out
+
+
+def _refine(machine: Machine, xy: np.ndarray, objective: Objective, anchors: np.ndarray, best: np.ndarray,
+            points: np.ndarray, guess: np.ndarray) -> None:
+    """best[points] from Newton's method started at `guess`, where it converges to an interior
+    minimum no worse, at that point, than either anchor's own optimum (the basin of the global
+    optimum at both ends); the full search where it does not."""
+    at = xy[points]
 
     def f(which: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """The cost of table positions x at points[which], x holding one or more runs of len(which)."""
-        return admissible_cost(machine, np.tile(points[which], (len(x) // len(which), 1)), x, objective)[0]
+        """The cost of table positions x at at[which], x holding one or more runs of len(which)."""
+        return admissible_cost(machine, np.tile(at[which], (len(x) // len(which), 1)), x, objective)[0]
 
-    x_left, x_right = best[anchors[gap]], best[anchors[gap + 1]]
-    share = (inner - anchors[gap]) / (anchors[gap + 1] - anchors[gap])
-    found, cost, ok = _newton(f, x_left + share * (x_right - x_left))
-    # no worse than either anchor's own optimum, taken at this point: the same basin as both
-    left, right = np.split(f(np.arange(len(inner)), np.concatenate([x_left, x_right])), 2)
+    gap = np.searchsorted(anchors, points) - 1
+    found, cost, ok = _newton(f, guess)
+    left, right = np.split(f(np.arange(len(points)), np.concatenate([best[anchors[gap]], best[anchors[gap + 1]]])), 2)
     ok &= (cost <= left * (1 + 1e-12)) & (cost <= right * (1 + 1e-12))
-    best[inner[ok]] = found[ok]
+    best[points[ok]] = found[ok]
     if not ok.all():
-        best[inner[~ok]] = per_point_optimum(machine, points[~ok], objective)
-    return best
+        best[points[~ok]] = per_point_optimum(machine, at[~ok], objective)
 
 
 NEWTON_STEP = 1e-5          # m: the finite-difference step of the Newton refinement
 NEWTON_ITERATIONS = 4       # at most: from the anchors' interpolation two steps usually converge
+NEWTON_CONVERGED = 1e-8     # m: a step this small ends the refinement (it lands within about 1e-12 m)
 
 
 def _newton(f, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Newton's method on the cost of each point from x, by central differences; (x, cost, converged).
 
     `f(which, x)` is the cost at points `which` of one or more runs of table positions. A
-    point is converged once a step is below 1e-9 m, every step before it finite and the
+    point is converged once a step is below `NEWTON_CONVERGED`, every step before it finite and the
     curvature positive (a minimum, not an edge: the cost finite on both sides), and its
     cost no higher than where it started; only the points still moving are evaluated
     again, the three positions of a step in one call. The cost returned is the one before
-    that last step (of under 1e-9 m): at most the cost where the step lands plus a term
+    that last step (of under 1e-8 m): at most the cost where the step lands plus a term
     of second order in the step, negligible against the 1e-12 the callers compare to.
     """
     h = NEWTON_STEP
@@ -172,7 +213,7 @@ def _newton(f, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         moving = (np.isfinite(step) & np.isfinite(centre) & np.isfinite(plus) & np.isfinite(minus)
                   & (np.abs(step) < 1e-2))
         x[active[moving]] += step[moving]
-        done = moving & (np.abs(step) < 1e-9) & (centre <= start[active])
+        done = moving & (np.abs(step) < NEWTON_CONVERGED) & (centre <= start[active])
         converged[active[done]] = True
         cost[active[done]] = centre[done]
         active = active[moving & ~done]
@@ -190,7 +231,7 @@ def _basin_minima(f, low: np.ndarray, high: np.ndarray, iterations: int) -> tupl
     brackets where it does not (an edge of the admissible set nearby, a step out of the
     bracket) go on by golden section to the end. A converged Newton point inside the bracket
     and no worse than its best point is the minimum golden section closes in on, found to
-    1e-9 m and better."""
+    1e-10 m and better."""
     every = np.arange(len(low))
     x, value, low, high = _golden(lambda x: f(every, x), low, high, GOLDEN_BEFORE_NEWTON)
     found, cost, ok = _newton(f, x)
