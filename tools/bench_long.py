@@ -4,8 +4,9 @@
 Circle jobs (the paper's circle, turned again and again) of 10 s, 10 min, 30 min, 1 h and 8 h
 at the 1 ms cycle with `optimal` and `global`, and a G-code program of 200,000 lines (a
 polygon of 1 mm sides around the same circle, lines that the look-ahead can neither merge
-nor blend away). Each case runs `orthoglide check` in a subprocess of its own and reads its
-peak resident set (ru_maxrss of the child); the 10 s job is the baseline in the same run.
+nor blend away). Each case runs `orthoglide check` in a subprocess of its own: its peak memory
+with the planner it forks, the two together (proportional set size, sampled), and the largest
+process's own peak resident set (ru_maxrss); the 10 s job is the baseline in the same run.
 The goals (issue 13): under 300 MB at every length, the 1 h job checked in under 20 s, the
 200,000 lines in under 30 s. Prints what it measures, also where it falls short, and a
 case the limits on input refuse (past 8 h) as refused. Asserts nothing.
@@ -67,18 +68,25 @@ def gcode_job(directory: Path, lines: int) -> Path:
     return job
 
 
-def measure(job: Path) -> tuple[float, float, int, str]:
-    """(wall s, peak resident MB, exit status, last line) of `orthoglide check JOB` in a child
-    (the only child of this process: ru_maxrss of the children is its peak)."""
+def measure(job: Path) -> tuple[float, float, float, int, str]:
+    """(wall s, peak MB of its processes together, peak resident MB of the largest, exit status,
+    last line) of `orthoglide check JOB` in a child (the only child of this process: ru_maxrss
+    of the children is the largest's peak); the check forks a planner, so the processes
+    together are sampled every 0.1 s, each shared page counted once (`session_pss_mb`)."""
     start = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "orthoglide", "check", str(job)], capture_output=True, text=True)
+    check = subprocess.Popen([sys.executable, "-m", "orthoglide", "check", str(job)], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    together = 0.0
+    while check.poll() is None:
+        together = max(together, session_pss_mb(check.pid))
+        time.sleep(0.1)
     wall = time.perf_counter() - start
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss    # KiB
-    out = (done.stdout + done.stderr).strip().splitlines()
+    largest = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss    # KiB
+    out = check.stdout.read().strip().splitlines()
     last = out[-1] if out else ""
-    if done.returncode != 0:
+    if check.returncode != 0:
         last = next((line.strip() for line in out if "error" in line or line.strip().startswith("- ")), last)
-    return wall, peak / 1024.0, done.returncode, last
+    return wall, together, largest / 1024.0, check.returncode, last
 
 
 def session_pss_mb(session: int) -> float:
@@ -141,13 +149,14 @@ def main(argv: list[str] | None = None) -> int:
                  for name in lengths for strategy in args.strategies.split(",")]
         if args.gcode_lines:
             cases.append((f"G-code {args.gcode_lines} lines", gcode_job(directory, args.gcode_lines)))
-        print(f"{'case':<28} {'check s':>9} {'peak MB':>9}  outcome")
+        print(f"{'case':<28} {'check s':>9} {'peak MB':>9} {'largest':>9}  outcome (peak: the check and its "
+              f"planner together; largest: the largest process's own)")
         for name, job in cases:
             # ru_maxrss of the children is the largest child's so far: each case under a parent of its own
             done = subprocess.run([sys.executable, __file__, "--one", str(job)], capture_output=True, text=True)
-            wall, peak, status, last = done.stdout.strip().split("\t")
-            print(f"{name:<28} {float(wall):9.2f} {float(peak):9.1f}  {'OK' if status == '0' else 'refused'}: "
-                  f"{last[:110]}", flush=True)
+            wall, peak, largest, status, last = done.stdout.strip().split("\t")
+            print(f"{name:<28} {float(wall):9.2f} {float(peak):9.1f} {float(largest):9.1f}  "
+                  f"{'OK' if status == '0' else 'refused'}: {last[:110]}", flush=True)
         if args.run_seconds:
             print(f"\n{'case':<28} {'1st SYNC s':>10} {'peak MB':>9}  outcome (run, {args.run_seconds:g} s of motion, "
                   "then Ctrl-C; peak: the run, servo and simulated drives' processes together)")
@@ -160,8 +169,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def one(job: str) -> int:
-    wall, peak, status, last = measure(Path(job))
-    print(f"{wall:.3f}\t{peak:.1f}\t{status}\t{last}")
+    wall, peak, largest, status, last = measure(Path(job))
+    print(f"{wall:.3f}\t{peak:.1f}\t{largest:.1f}\t{status}\t{last}")
     return 0
 
 
