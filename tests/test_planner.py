@@ -294,3 +294,12 @@ def test_the_basin_search_finds_golden_sections_minimum_with_newton_where_the_co
     golden_x, golden_value, _, _ = redundancy._golden(lambda x: cost(np.arange(3), x), low, high, 40)
     assert np.all(value <= golden_value) and np.all(np.abs(x - centres) < 1e-9)
     assert abs(golden_x[0] - centres[0]) > abs(x[0] - centres[0])        # Newton's is the finer
+
+
+def test_the_basin_search_of_no_bracket_is_empty():
+    """No grid minimum anywhere (every point out of reach): nothing to refine, no call of the cost."""
+    def cost(which, x):
+        raise AssertionError("called")
+
+    x, value = redundancy._basin_minima(cost, np.zeros(0), np.zeros(0), 40)
+    assert x.shape == value.shape == (0,)

@@ -233,6 +233,8 @@ def _basin_minima(f, low: np.ndarray, high: np.ndarray, iterations: int) -> tupl
     and no worse than its best point is the minimum golden section closes in on, found to
     1e-10 m and better."""
     every = np.arange(len(low))
+    if len(every) == 0:
+        return low.copy(), np.full(0, np.inf)
     x, value, low, high = _golden(lambda x: f(every, x), low, high, GOLDEN_BEFORE_NEWTON)
     found, cost, ok = _newton(f, x)
     ok &= (cost <= value) & (found >= low) & (found <= high)
