@@ -14,7 +14,10 @@ that the loop itself only sends frames and polls arrays (see `feedback`):
 
 The cyclic hot path stays out of canopen and its threads: in `cyclic()` the loop sends
 the RPDO1s, SYNC and the controller's heartbeat (`send_targets`) and reads the bus
-itself (`receive`). Sketch (`bus` is the bus given to the group):
+itself (`receive`). On a bus that carries packed `can_frame`s (`send_frames` and
+`read_frames`, the local bus's) neither side makes a python-can `Message`: the cycle's
+frames are one packed array whose RPDO payloads are a view of the layout's dtype, and what
+comes back is decoded from tables by COB-ID. Sketch (`bus` is the bus given to the group):
 
     counts = group.bring_up()                     # actual positions; the first targets
     group.feedback.reset()                        # TPDO k answers SYNC k
@@ -48,11 +51,14 @@ from . import cia402 as ds
 from . import eds as edsfile
 from . import frames
 from .feedback import HEARTBEAT_TIMEOUT_PERIODS, Faults, Feedback
+from .localbus import FRAME, FRAME_BYTES, MAX_PACKET
 from .outputs import Output, OutputAnswers, OutputError, OutputNodes
 from .pdo import PdoLayout, PdoLayoutError
 
 logger = logging.getLogger(__name__)
 
+RECEIVE_PACKETS = 4                # whole packets the cyclic reader takes per call (what is left: next cycle)
+_TPDO, _EMCY, _HEARTBEAT, _OUTPUT = range(4)    # what a frame received in the cyclic phase is
 _NOTIFIER_CYCLE = 0.02             # s: longest receive wait, so that close() is prompt
 SEND_RETRY_FRACTION = 0.5          # of a cycle: how long a refused cyclic frame is sent again
 SEND_RETRY_PAUSE = 50e-6           # s between two tries (a frame is 47 to 135 us at 1 Mbit/s)
@@ -464,6 +470,21 @@ class DriveGroup:
         self._cycle_frames = (*self._rpdo_messages, self.sync)
         self._beating_frames = self._cycle_frames + ((self._heartbeat_message,)
                                                      if self._heartbeat_message is not None else ())
+        # ... and for a bus of packed can_frames, the same frames packed, the payloads a view of them
+        self._send_frames = getattr(bus, "send_frames", None)
+        self._read_frames = getattr(bus, "read_frames", None)
+        self._packed = np.zeros((len(self._beating_frames), FRAME_BYTES), np.uint8)
+        for row, msg in zip(self._packed, self._beating_frames):
+            FRAME.pack_into(row, 0, msg.arbitration_id, len(msg.data), bytes(msg.data))
+        self._packed_rpdo = np.ndarray((len(self.drives),), self.rpdo_layout.dtype, self._packed, 8, (FRAME_BYTES,))
+        self._packed_cycle = self._packed[:len(self._cycle_frames)]
+        self._received = np.zeros((RECEIVE_PACKETS * MAX_PACKET // FRAME_BYTES, FRAME_BYTES), np.uint8)
+        self._received_bytes = memoryview(self._received).cast("B")
+        self._received_kinds = {
+            **{frames.TPDO1 + n: (_TPDO, i) for i, n in enumerate(self.node_ids)},
+            **{frames.EMCY + n: (_EMCY, n) for n in self.node_ids},
+            **{frames.HEARTBEAT + n: (_HEARTBEAT, n) for n in self.node_ids},
+            **{cob: (_OUTPUT, None) for cob in self.output_answers.cob_ids}}
 
     def frames_per_cycle(self) -> tuple:
         """Every frame this configuration puts on the bus, per cycle (see `busload.csp_frames`)."""
@@ -602,15 +623,24 @@ class DriveGroup:
         the bus's pace, so a short burst is absorbed within the cycle, a dead bus is a fault.
         """
         self._retry_until = 0.0
+        beat = False
+        if self._heartbeat_every:
+            period = (self._cycles if cycle is None else cycle) // self._heartbeat_every
+            beat = period != self._beat_period
+        if self._send_frames is not None:
+            payload = self._packed_rpdo
+            payload["controlword"] = controlword
+            payload["target_position"] = targets
+            self._send(self._send_frames, self._packed if beat else self._packed_cycle)
+            if self._heartbeat_every:
+                self._beat_period = period
+                self._cycles += 1
+            return
         payload = self._rpdo
         payload["controlword"] = controlword
         payload["target_position"] = targets
         for msg, (start, stop) in zip(self._rpdo_messages, self._rpdo_bytes):
             msg.data = self._rpdo_view[start:stop].tobytes()
-        beat = False
-        if self._heartbeat_every:
-            period = (self._cycles if cycle is None else cycle) // self._heartbeat_every
-            beat = period != self._beat_period
         frames = self._beating_frames if beat else self._cycle_frames
         if self._send_burst is not None:
             self._send(self._send_burst, frames)
@@ -623,7 +653,15 @@ class DriveGroup:
             self._cycles += 1
 
     def receive(self) -> None:
-        """Everything the bus holds, non-blocking, into `feedback` and `faults` (the cyclic phase's reader)."""
+        """Everything the bus holds, non-blocking, into `feedback` and `faults` (the cyclic phase's reader).
+
+        Frames of other COB-IDs are other nodes' business and pass, as on a CAN bus; a TPDO1 of
+        the wrong length is counted (`feedback.malformed`) and dropped; an EMCY needs its 3
+        bytes, a heartbeat its one, an output node's SDO answer goes to `output_answers`.
+        """
+        if self._read_frames is not None:
+            self._receive_packed()
+            return
         bus, tpdo, emcy, heartbeat = self.bus, self._tpdo_nodes, self._emcy_nodes, self._heartbeat_nodes
         while (msg := bus.recv(0)) is not None:
             cob = msg.arbitration_id
@@ -636,6 +674,30 @@ class DriveGroup:
                 self.faults.on_heartbeat(heartbeat[cob], msg.data[0] & 0x7F)
             elif cob in self.output_answers.cob_ids:
                 self.output_answers.on_message(msg)
+
+    def _receive_packed(self) -> None:
+        """`receive` on a bus of packed can_frames: what waits, decoded from the tables by COB-ID
+        (with its flags: an extended, remote or error frame is no frame of the drives')."""
+        while count := self._read_frames(self._received_bytes):
+            kinds, feedback, faults = self._received_kinds, self.feedback, self.faults
+            with feedback.lock:
+                for cob, dlc, data in FRAME.iter_unpack(self._received_bytes[:count * FRAME_BYTES]):
+                    kind = kinds.get(cob)
+                    if kind is None:
+                        continue
+                    what, which = kind
+                    if what == _TPDO:
+                        feedback.put(which, dlc, data)
+                    elif what == _EMCY:
+                        if dlc >= 3:
+                            faults.on_emcy_code(which, *frames.decode_emcy(data))
+                    elif what == _HEARTBEAT:
+                        if dlc:
+                            faults.on_heartbeat(which, data[0] & 0x7F)
+                    else:
+                        self.output_answers.on_message(can.Message(arbitration_id=cob, data=data[:dlc], check=False))
+            if count * FRAME_BYTES <= len(self._received_bytes) - MAX_PACKET:
+                return                       # room was left: nothing more was waiting
 
     def send_outputs(self, writes: Sequence[can.Message]) -> None:
         """A tool event's output writes (`outputs.event_writes`), each to be answered in time."""

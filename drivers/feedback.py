@@ -6,7 +6,8 @@ the loop's per-cycle reads are a few attribute and array reads with no locking:
   - `Feedback`: a python-can listener that decodes every TPDO1 by copying its 6 bytes
     into a record array whose dtype is the PDO's mapping (statusword, position actual
     value), stamped with the loop's cycle count; nothing is allocated per frame beyond
-    what python-can does;
+    what python-can does; `put` is the same decoding for a reader without `Message`s
+    (the cyclic loop's on the local bus);
   - `Faults`: EMCYs, lost heartbeats (none for `HEARTBEAT_TIMEOUT_PERIODS` producer
     periods) and heartbeats telling another NMT state than OPERATIONAL, each kept as a
     `DriveFault`, with a counter and the first fault for the loop to poll.
@@ -141,26 +142,28 @@ class Feedback(can.Listener):
         self.position_actual_value = self.records["position_actual_value"]
         self.received_cycle = np.full(len(node_ids), -1, np.int64)
         self.malformed = 0            # TPDO1s of the wrong length, dropped
-        self._lock = threading.Lock()
+        self.lock = threading.Lock()  # held by whoever decodes, and by `snapshot`
         self._bytes = memoryview(self.records.view(np.uint8))
-        self._slots = {frames.TPDO1 + node_id: (i, slice(nbytes * i, nbytes * (i + 1)))
-                       for i, node_id in enumerate(node_ids)}
+        self._where = tuple(slice(nbytes * i, nbytes * (i + 1)) for i in range(len(node_ids)))
+        self._slots = {frames.TPDO1 + node_id: i for i, node_id in enumerate(node_ids)}
 
     def on_message_received(self, msg: can.Message) -> None:
-        slot = self._slots.get(msg.arbitration_id)
-        if slot is None:
-            return
-        if len(msg.data) != self.nbytes:
+        index = self._slots.get(msg.arbitration_id)
+        if index is not None:
+            with self.lock:
+                self.put(index, len(msg.data), msg.data)
+
+    def put(self, index: int, dlc: int, data) -> None:
+        """Drive `index`'s TPDO1 of `dlc` bytes (`data` may be longer: a can_frame's 8), under `lock`."""
+        if dlc != self.nbytes:
             self.malformed += 1
             return
-        index, where = slot
-        with self._lock:
-            self._bytes[where] = msg.data
-            self.received_cycle[index] += 1
+        self._bytes[self._where[index]] = data[:dlc]
+        self.received_cycle[index] += 1
 
     def reset(self) -> None:
         """Count SYNCs from here: call before the first SYNC of a loop."""
-        with self._lock:
+        with self.lock:
             self.received_cycle[:] = -1
 
     def snapshot(self, received: np.ndarray, statusword: np.ndarray, position: np.ndarray) -> None:
@@ -169,7 +172,7 @@ class Feedback(can.Listener):
         A frame decoded between reading the count and the position would pair a
         position with the wrong SYNC: the copy and the decoding share a lock.
         """
-        with self._lock:
+        with self.lock:
             np.copyto(received, self.received_cycle)
             np.copyto(statusword, self.statusword)
             np.copyto(position, self.position_actual_value)

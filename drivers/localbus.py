@@ -13,7 +13,10 @@ each frame one 16-byte packet (SocketCAN's `can_frame` layout) to every other
 connection, as a CAN bus delivers every frame to every other node. `send_burst` sends
 several frames as one packet of n x 16 bytes (one system call per peer instead of n: a
 servo cycle's RPDOs and SYNC, the drives' TPDOs); the receiver hands them over one by
-one, in order. A packet whose length is no multiple of 16, or too long for a burst, is
+one, in order. The servo loop's cyclic phase skips python-can's `Message` on both sides:
+`send_frames` sends frames already packed as `can_frame`s, and `read_frames` copies every
+whole frame waiting into the caller's buffer, as they came, without a `Message` each. A
+packet whose length is no multiple of 16, or too long for a burst, is
 dropped and counted (`malformed`). Datagram sockets
 would need no connections, but Linux queues at most `net.unix.max_dgram_qlen` (10)
 datagrams per receiver: about one cycle of this machine's frames. Sending never waits:
@@ -42,9 +45,11 @@ import can
 
 logger = logging.getLogger(__name__)
 
-_FRAME = struct.Struct("<IB3x8s")       # SocketCAN's can_frame: id with flags, dlc, data
+FRAME = struct.Struct("<IB3x8s")        # SocketCAN's can_frame: id with flags, dlc, data
+FRAME_BYTES = FRAME.size
 MAX_BURST = 64                          # frames in one packet: a receiver's buffer holds any packet whole
-_EFF, _RTR, _ERR = 0x80000000, 0x40000000, 0x20000000
+MAX_PACKET = MAX_BURST * FRAME_BYTES
+EFF, RTR, ERR = 0x80000000, 0x40000000, 0x20000000      # can_frame's flags in its id
 
 
 def channel_directory(channel: str) -> Path:
@@ -106,9 +111,9 @@ class LocalBus(can.BusABC):
         self.overruns = 0               # frames a full peer queue did not take
         self.malformed = 0              # packets received that were no whole number of frames, dropped
         self._ready: list[tuple[int, int]] = []
-        self._outbox = bytearray(MAX_BURST * _FRAME.size)               # the packet being sent
-        self._packets = tuple(memoryview(self._outbox)[:n * _FRAME.size] for n in range(MAX_BURST + 1))
-        self._inbox = bytearray(MAX_BURST * _FRAME.size)                # the packet being handed over
+        self._outbox = bytearray(MAX_BURST * FRAME_BYTES)               # the packet being sent
+        self._packets = tuple(memoryview(self._outbox)[:n * FRAME_BYTES] for n in range(MAX_BURST + 1))
+        self._inbox = bytearray(MAX_BURST * FRAME_BYTES)                # the packet being handed over
         self._next = self._end = 0      # the inbox's next frame and its end (bytes)
         super().__init__(channel=channel, **kwargs)
 
@@ -142,7 +147,7 @@ class LocalBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._pack(msg, 0)
-        self._deliver(1)
+        self._deliver(self._packets[1])
 
     def send_burst(self, messages: Sequence[can.Message], timeout: float | None = None) -> None:
         """Several frames, in order, as one packet to every peer (`MAX_BURST` frames a packet
@@ -150,27 +155,31 @@ class LocalBus(can.BusABC):
         for first in range(0, len(messages), MAX_BURST):
             count = min(MAX_BURST, len(messages) - first)
             for n in range(count):
-                self._pack(messages[first + n], n * _FRAME.size)
-            self._deliver(count)
+                self._pack(messages[first + n], n * FRAME_BYTES)
+            self._deliver(self._packets[count])
+
+    def send_frames(self, packet) -> None:
+        """Frames already packed as `can_frame`s (a buffer of n x 16 bytes, n <= `MAX_BURST`),
+        as one packet to every peer, as `send_burst` sends them: no `Message` to pack."""
+        self._deliver(packet)
 
     def _pack(self, msg: can.Message, offset: int) -> None:
-        cob = msg.arbitration_id | (_EFF if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0) \
-            | (_ERR if msg.is_error_frame else 0)
+        cob = msg.arbitration_id | (EFF if msg.is_extended_id else 0) | (RTR if msg.is_remote_frame else 0) \
+            | (ERR if msg.is_error_frame else 0)
         data = bytes(msg.data)
         if len(data) > 8:
             raise can.CanOperationError("local bus: CAN FD frames are not carried")
-        _FRAME.pack_into(self._outbox, offset, cob, len(data), data)
+        FRAME.pack_into(self._outbox, offset, cob, len(data), data)
 
-    def _deliver(self, count: int) -> None:
-        """The outbox's first `count` frames, as one packet, to every peer."""
-        packet = self._packets[count]
+    def _deliver(self, packet) -> None:
+        """One packet of frames to every peer."""
         if self._joining.poll(0):
             self._accept()
         for fd, peer in self._sending:
             try:
                 peer.send(packet)
             except BlockingIOError:
-                self.overruns += count
+                self.overruns += len(packet) // FRAME_BYTES
             except OSError:              # the peer closed or died
                 self._drop(fd)
 
@@ -187,44 +196,64 @@ class LocalBus(can.BusABC):
         deadline = None if timeout is None else time.monotonic() + timeout
         while self._next == self._end:   # the last packet handed over whole: read another
             if self._ready:
-                self._read(self._ready.pop()[0])
+                self._next, self._end = 0, self._read(self._ready.pop()[0], self._inbox)
                 continue
             left = -1 if deadline is None else max(0.0, deadline - time.monotonic())
             self._ready = self._poll.poll(left)
             if not self._ready:
                 return None, False
         offset = self._next
-        self._next += _FRAME.size
+        self._next += FRAME_BYTES
         return self._message(offset), False
 
-    def _read(self, fd: int) -> None:
-        """One packet of `fd`'s into the inbox, if it has one."""
+    def read_frames(self, out) -> int:
+        """Every whole frame waiting, in order, into `out` (a writable buffer of at least
+        `MAX_PACKET` bytes) as `can_frame`s, without waiting and without a `Message` each:
+        the number of frames. What does not fit stays for the next call; a frame `recv` has
+        not handed over yet comes first. A sender's frames keep their order, as with `recv`."""
+        out = memoryview(out).cast("B")
+        at = 0
+        if self._next < self._end:
+            at = self._end - self._next
+            out[:at] = self._inbox[self._next:self._end]
+            self._next = self._end
+        if not self._ready:
+            self._ready = self._poll.poll(0)
+        room = len(out) - MAX_PACKET
+        while self._ready and at <= room:
+            at += self._read(self._ready.pop()[0], out[at:])
+        return at // FRAME_BYTES
+
+    def _read(self, fd: int, into) -> int:
+        """One packet of `fd`'s into `into` if it has one: its length in bytes, 0 for none
+        (or one dropped as malformed)."""
         if fd == self._listener.fileno():
             self._accept()
-            return
+            self._ready += self._poll.poll(0)    # a peer that joined may have sent already
+            return 0
         peer = self._peers.get(fd)
         if peer is None:
-            return
+            return 0
         try:
-            size = peer.recv_into(self._inbox, 0, socket.MSG_TRUNC)     # the packet's length, even if cut
+            size = peer.recv_into(into, MAX_PACKET, socket.MSG_TRUNC)    # the packet's length, even if cut
         except BlockingIOError:
-            return
+            return 0
         except OSError:
             size = 0
         if not size:                     # the peer closed its end
             self._drop(fd)
-            return
+            return 0
         self._ready.append((fd, 0))      # it may hold more: read it again before polling
-        if size % _FRAME.size or size > len(self._inbox):
+        if size % FRAME_BYTES or size > MAX_PACKET:
             self.malformed += 1
             logger.debug("local bus %s: a packet of %d bytes dropped", self._channel, size)
-            return
-        self._next, self._end = 0, size
+            return 0
+        return size
 
     def _message(self, offset: int) -> can.Message:
-        cob, dlc, data = _FRAME.unpack_from(self._inbox, offset)
-        return can.Message(timestamp=time.time(), arbitration_id=cob & 0x1FFFFFFF, is_extended_id=bool(cob & _EFF),
-                           is_remote_frame=bool(cob & _RTR), is_error_frame=bool(cob & _ERR), dlc=dlc,
+        cob, dlc, data = FRAME.unpack_from(self._inbox, offset)
+        return can.Message(timestamp=time.time(), arbitration_id=cob & 0x1FFFFFFF, is_extended_id=bool(cob & EFF),
+                           is_remote_frame=bool(cob & RTR), is_error_frame=bool(cob & ERR), dlc=dlc,
                            data=data[:dlc], channel=self._channel, is_rx=True, check=False)
 
     def shutdown(self) -> None:

@@ -14,6 +14,7 @@ import os
 import socket
 import struct
 import sys
+import time
 
 import can
 import numpy as np
@@ -162,11 +163,11 @@ class RefusingLocalBus(LocalBus):
         super().__init__(*args, **kw)
         self.refusals = refusals
 
-    def send_burst(self, messages, timeout=None):
+    def send_frames(self, packet):          # the cycle's packed frames
         if self.refusals:
             self.refusals -= 1
             raise can.CanOperationError("Failed to transmit: No buffer space available")
-        super().send_burst(messages, timeout)
+        super().send_frames(packet)
 
 
 def test_a_refused_burst_is_sent_again_whole_and_a_dead_one_raises(channel):
@@ -232,3 +233,74 @@ def test_the_simulated_drives_answer_a_sync_with_one_burst_of_their_tpdos(channe
     for packet in got:
         cobs = [CAN_FRAME.unpack_from(packet, 16 * i)[0] for i in range(len(packet) // 16)]
         assert [c for c in cobs if c & ~0x7F == frames.TPDO1] == [frames.TPDO1 + n for n in NODES]
+
+
+def tpdo(node: int, statusword: int, position: int) -> bytes:
+    return CAN_FRAME.pack(frames.TPDO1 + node, 6, frames.encode_tpdo1(statusword, position))
+
+
+def test_a_burst_of_mixed_frames_is_decoded_in_order_without_messages(channel):
+    with can.Bus(interface="local", channel=channel) as bus:
+        peer = raw_peer(bus)
+        group = group_on(bus)
+        group.faults.arm()
+        group.reset_feedback()
+        peer.send(tpdo(1, 0x1237, -5) + tpdo(2, 0x1237, 7)
+                  + CAN_FRAME.pack(frames.TPDO1 + 3, 2, b"\x01\x02")                  # too short: malformed
+                  + CAN_FRAME.pack(0x80000000 | frames.TPDO1 + 3, 6, bytes(6))        # extended id: not the drive's
+                  + CAN_FRAME.pack(0x40000000 | frames.TPDO1 + 3, 6, bytes(6))        # remote frame: no data of it
+                  + CAN_FRAME.pack(0x123, 8, bytes(8))                                # another node's: passes
+                  + CAN_FRAME.pack(frames.HEARTBEAT + 2, 1, bytes([ds.NMT_PRE_OPERATIONAL]))
+                  + tpdo(1, 0x1637, -6)                                               # the later one wins
+                  + CAN_FRAME.pack(frames.EMCY + 3, 8, frames.encode_emcy(0x2310, 0x03)))
+        peer.send(tpdo(3, 0x0237, 99))                                                # a second packet
+        time.sleep(0.05)
+        group.receive()
+        peer.close()
+    feedback = group.feedback
+    assert feedback.received_cycle.tolist() == [1, 0, 0]
+    assert feedback.statusword.tolist() == [0x1637, 0x1237, 0x0237]
+    assert feedback.position_actual_value.tolist() == [-6, 7, 99]
+    assert feedback.malformed == 1
+    assert [(f.node_id, f.source, f.code, f.register) for f in group.faults.log] == [
+        (2, 'nmt', ds.EMCY_COMMUNICATION, 0), (3, 'emcy', 0x2310, 0x03)]
+
+
+def test_read_frames_hands_over_what_recv_left_first_and_drops_a_malformed_packet(channel):
+    with can.Bus(interface="local", channel=channel) as bus:
+        peer = raw_peer(bus)
+        peer.send(tpdo(1, 1, 1) + tpdo(1, 2, 2) + tpdo(1, 3, 3))
+        peer.send(tpdo(2, 4, 4)[:15])                                    # no whole frame
+        peer.send(tpdo(2, 5, 5))
+        time.sleep(0.05)
+        assert bytes(bus.recv(1.0).data) == frames.encode_tpdo1(1, 1)   # one of three handed over by recv
+        out = np.zeros((2 * MAX_BURST, 16), np.uint8)
+        count = bus.read_frames(out)
+        assert bus.read_frames(out) == 0                                 # nothing more, and no wait
+        peer.close()
+    got = [CAN_FRAME.unpack_from(out, 16 * i) for i in range(count)]
+    assert [(cob, data[:6]) for cob, _, data in got] == [
+        (frames.TPDO1 + 1, frames.encode_tpdo1(2, 2)), (frames.TPDO1 + 1, frames.encode_tpdo1(3, 3)),
+        (frames.TPDO1 + 2, frames.encode_tpdo1(5, 5))]
+    assert bus.malformed == 1
+
+
+def test_the_capture_records_a_received_burst_in_order_as_received(channel):
+    ring = Ring(FRAME, 1 << 8)
+    bus = CapturedBus(can.Bus(interface="local", channel=channel), ring)
+    try:
+        peer = raw_peer(bus.bus)
+        group = group_on(bus)
+        peer.send(tpdo(1, 0x1237, 5) + CAN_FRAME.pack(0x80001234, 2, b"\x0a\x0b") + tpdo(3, 0x1237, 6))
+        time.sleep(0.05)
+        group.receive()
+        messages, lost = FrameReader(ring).take()
+        peer.close()
+    finally:
+        bus.shutdown()
+        ring.close()
+    assert lost == 0
+    assert [(m.arbitration_id, m.is_extended_id, bytes(m.data), m.is_rx) for m in messages] == [
+        (frames.TPDO1 + 1, False, frames.encode_tpdo1(0x1237, 5), True), (0x1234, True, b"\x0a\x0b", True),
+        (frames.TPDO1 + 3, False, frames.encode_tpdo1(0x1237, 6), True)]
+    assert group.feedback.position_actual_value.tolist() == [5, 0, 6]

@@ -30,6 +30,7 @@ from typing import Callable, Sequence
 import can
 import numpy as np
 
+from orthoglide.drivers import localbus
 from orthoglide.servo.shared import Ring
 from orthoglide.servo.state import COLUMNS, CycleRecords
 
@@ -67,9 +68,13 @@ class RunLogError(OSError):
     """A file of the run log could not be written: the run must not go on unrecorded."""
 
 
-FRAME = np.dtype([("time", "<f8"), ("id", "<u4"), ("flags", "u1"), ("dlc", "u1"), ("data", "u1", 8)])
-_FRAME_RECORD = struct.Struct("<dIBB8s")        # FRAME, byte for byte
-_RECEIVED = 8                   # flags: bit 0 extended id, 1 remote, 2 error, 3 received
+#: A frame as the capture records it: when, which way, and SocketCAN's can_frame (the id with
+#: its extended, remote and error flags, the dlc, 8 bytes), so that a burst of packed frames
+#: is recorded by copying its bytes.
+FRAME = np.dtype([("time", "<f8"), ("received", "u1"), ("pad", "u1", 3),
+                  ("id", "<u4"), ("dlc", "u1"), ("pad2", "u1", 3), ("data", "u1", 8)])
+_CAN_FRAME_AT = FRAME.fields["id"][1]           # where the can_frame starts in a record
+_FRAME_RECORD = struct.Struct("<dB3x" + localbus.FRAME.format.lstrip("<"))   # FRAME, byte for byte
 
 
 class CapturedBus(can.BusABC):
@@ -86,7 +91,8 @@ class CapturedBus(can.BusABC):
     caller's, canopen's notifier): a lock keeps the ring's one-writer rule, and is held
     across a send, so that a reply the notifier receives meanwhile is recorded after it.
     Where the wrapped bus sends bursts (`send_burst`), so does the capture, recording every
-    frame of a burst, in order.
+    frame of a burst, in order; where it carries packed frames (`send_frames`, `read_frames`),
+    so does the capture, recording a packet's frames with one copy, stamped with one time.
     """
 
     def __init__(self, bus: can.BusABC, frames: Ring):
@@ -96,6 +102,12 @@ class CapturedBus(can.BusABC):
         self._lock = threading.Lock()
         if hasattr(bus, "send_burst"):       # offered only where the bus has it: others send frame by frame
             self.send_burst = self._send_burst
+        if hasattr(bus, "send_frames"):
+            self.send_frames, self.read_frames = self._send_frames, self._read_frames
+        self._packet = np.zeros(localbus.MAX_BURST * 4, FRAME)      # a packet's records, before the ring
+        self._packet_frames = self._packet.view(np.uint8).reshape(len(self._packet), FRAME.itemsize)[
+            :, _CAN_FRAME_AT:_CAN_FRAME_AT + localbus.FRAME_BYTES]
+        self._packet_time, self._packet_received = self._packet["time"], self._packet["received"]
         super().__init__(channel=bus.channel_info)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -111,10 +123,35 @@ class CapturedBus(can.BusABC):
             for msg in messages:
                 self._put(msg, stamp, 0)
 
+    def _send_frames(self, packet: np.ndarray) -> None:
+        """packet: (n, 16) uint8, n can_frames."""
+        with self._lock:
+            stamp = time.time()
+            self.bus.send_frames(packet)
+            self._put_frames(packet, stamp, 0)
+
+    def _read_frames(self, out) -> int:
+        with self._lock:
+            count = self.bus.read_frames(out)
+            if count:
+                stamp = time.time()
+                for first in range(0, count, len(self._packet)):
+                    frames = np.frombuffer(out, np.uint8, (min(count, first + len(self._packet)) - first)
+                                           * localbus.FRAME_BYTES, first * localbus.FRAME_BYTES)
+                    self._put_frames(frames.reshape(-1, localbus.FRAME_BYTES), stamp, 1)
+            return count
+
+    def _put_frames(self, packet: np.ndarray, stamp: float, received: int) -> None:
+        count = len(packet)
+        self._packet_frames[:count] = packet
+        self._packet_time[:count] = stamp
+        self._packet_received[:count] = received
+        self._frames.write(self._packet[:count])
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self.bus.recv(timeout)
         if msg is not None:
-            self._record(msg, time.time(), _RECEIVED)
+            self._record(msg, time.time(), 1)
         return msg, True
 
     def _record(self, msg: can.Message, stamp: float, received: int) -> None:
@@ -123,9 +160,10 @@ class CapturedBus(can.BusABC):
 
     def _put(self, msg: can.Message, stamp: float, received: int) -> None:
         data = bytes(msg.data[:8])              # CAN FD: the first 8 bytes (the controller sends none)
-        flags = received | msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
+        cob = (msg.arbitration_id | localbus.EFF * msg.is_extended_id | localbus.RTR * msg.is_remote_frame
+               | localbus.ERR * msg.is_error_frame)
         # dlc: the data's length (a reused message may carry a stale one)
-        self._frames.pack_one(_FRAME_RECORD, stamp, msg.arbitration_id, flags, len(data), data)
+        self._frames.pack_one(_FRAME_RECORD, stamp, received, cob, len(data), data)
 
     def shutdown(self) -> None:
         super().shutdown()              # stops the periodic tasks (the heartbeat) first
@@ -152,11 +190,12 @@ class FrameReader:
             lost += missed
             self._position += missed + count
             taken = self._out[:count]
-            messages += [can.Message(timestamp=float(t), arbitration_id=int(cob), is_extended_id=bool(f & 1),
-                                     is_remote_frame=bool(f & 2), is_error_frame=bool(f & 4), is_rx=bool(f & 8),
-                                     dlc=int(dlc), data=bytes(data[:dlc]), check=False)
-                         for t, cob, f, dlc, data in zip(taken["time"], taken["id"], taken["flags"],
-                                                          taken["dlc"], taken["data"])]
+            messages += [can.Message(timestamp=float(t), arbitration_id=int(cob) & 0x1FFFFFFF,
+                                     is_extended_id=bool(cob & localbus.EFF), is_remote_frame=bool(cob & localbus.RTR),
+                                     is_error_frame=bool(cob & localbus.ERR), is_rx=bool(rx),
+                                     dlc=min(int(dlc), 8), data=bytes(data[:dlc]), check=False)
+                         for t, rx, cob, dlc, data in zip(taken["time"], taken["received"], taken["id"],
+                                                           taken["dlc"], taken["data"])]
             if count < len(self._out) and not missed:
                 return messages, lost
 
