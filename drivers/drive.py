@@ -476,7 +476,9 @@ class DriveGroup:
         self._packed = np.zeros((len(self._beating_frames), FRAME_BYTES), np.uint8)
         for row, msg in zip(self._packed, self._beating_frames):
             FRAME.pack_into(row, 0, msg.arbitration_id, len(msg.data), bytes(msg.data))
-        self._packed_rpdo = np.ndarray((len(self.drives),), self.rpdo_layout.dtype, self._packed, 8, (FRAME_BYTES,))
+        packed_rpdo = np.ndarray((len(self.drives),), self.rpdo_layout.dtype, self._packed, 8, (FRAME_BYTES,))
+        self._packed_controlword = packed_rpdo["controlword"]
+        self._packed_target = packed_rpdo["target_position"]
         self._packed_cycle = self._packed[:len(self._cycle_frames)]
         self._received = np.zeros((RECEIVE_PACKETS * MAX_PACKET // FRAME_BYTES, FRAME_BYTES), np.uint8)
         self._received_bytes = memoryview(self._received).cast("B")
@@ -628,9 +630,8 @@ class DriveGroup:
             period = (self._cycles if cycle is None else cycle) // self._heartbeat_every
             beat = period != self._beat_period
         if self._send_frames is not None:
-            payload = self._packed_rpdo
-            payload["controlword"] = controlword
-            payload["target_position"] = targets
+            self._packed_controlword.fill(controlword)
+            self._packed_target[:] = targets
             self._send(self._send_frames, self._packed if beat else self._packed_cycle)
             if self._heartbeat_every:
                 self._beat_period = period

@@ -304,3 +304,27 @@ def test_the_capture_records_a_received_burst_in_order_as_received(channel):
         (frames.TPDO1 + 1, False, frames.encode_tpdo1(0x1237, 5), True), (0x1234, True, b"\x0a\x0b", True),
         (frames.TPDO1 + 3, False, frames.encode_tpdo1(0x1237, 6), True)]
     assert group.feedback.position_actual_value.tolist() == [5, 0, 6]
+
+
+def test_receiving_keeps_nothing_per_cycle(channel):
+    ring = Ring(FRAME, 1 << 8)
+    bus = CapturedBus(can.Bus(interface="local", channel=channel), ring)
+    try:
+        peer = raw_peer(bus.bus)
+        group = group_on(bus)
+        packet = tpdo(1, 0x1237, 1) + tpdo(2, 0x1237, 2) + tpdo(3, 0x1237, 3)
+        peer.send(packet)
+        time.sleep(0.05)
+        for _ in range(1000):
+            peer.send(packet)
+            group.receive()
+        before = sys.getallocatedblocks()
+        for _ in range(20_000):
+            peer.send(packet)
+            group.receive()
+        assert sys.getallocatedblocks() - before < 100       # nothing kept per cycle (20,000 received)
+        assert group.feedback.received_cycle.tolist() == [21_000] * 3              # from -1, 21,001 TPDOs each
+        peer.close()
+    finally:
+        bus.shutdown()
+        ring.close()

@@ -192,6 +192,10 @@ class ServoLoop:
         running_mask = fatal | RUNNING_MASK
         masked = np.zeros(axes_count, np.uint16)
         wrong = np.zeros(axes_count, bool)
+        # compared as bytes: one comparison of a few bytes, where a numpy reduction costs a microsecond
+        all_running = np.full(axes_count, RUNNING, np.uint16).tobytes()
+        exceeded = np.zeros(axes_count, bool)
+        none_exceeded = exceeded.tobytes()
         records = self.records
         rows, capacity = records.rows, records.capacity
         feed = self.feed
@@ -199,13 +203,15 @@ class ServoLoop:
         stopping = None          # the controlled stop's targets, once asked for
         clock = self._clock = CycleClock(self.cycle_time, capacity=capacity)
         history = 1 << max(8, (4 * checks.feedback_timeout).bit_length())   # releases kept for the following error
-        sent = np.zeros((history, axes_count), np.int64)   # what went out, by release
+        # what went out, by axis and release: release r's targets in column (r + 1) % history, so
+        # that the target the r-th TPDO followed (release r - 1's) is at axis * history + r % history
+        sent = np.zeros((axes_count, history), np.int64)
         flat_sent = sent.ravel()
+        offsets = np.arange(axes_count) * history
         followed = np.zeros(axes_count, np.int64)
         expected = np.zeros(axes_count, np.int64)
         error = np.zeros(axes_count)
         worst = self._worst = np.zeros(axes_count)
-        axes = np.arange(axes_count)
         limits, counts_per_meter, timeout = checks.following_error, checks.counts_per_meter, checks.feedback_timeout
         operator = self.operator
         status_slot = self.status
@@ -334,36 +340,35 @@ class ServoLoop:
                 drives.send_outputs(output_writes[output])
                 output += 1
                 output_at = float(output_rows[output])
-            sent[i & (history - 1)] = target
+            sent[:, (i + 1) & (history - 1)] = target
             # -- what the drives said about the cycles before ------------------------------
             drives.receive()
             drives.read_feedback(received, status, actual)
             fault = drives.poll_faults(time.monotonic())       # EMCY, heartbeat lost or NMT state
             if fault is None and estop_at is None:      # after an E-stop the drives leave OPERATION ENABLED
-                oldest = int(received.min())
+                oldest = min(received.tolist())
                 if i > timeout and i - oldest > timeout:
                     node = drives.node_ids[int(np.argmin(received))]
                     fault = f"drive {node}: no feedback for {i - oldest} cycles"
                 elif oldest >= 0:
                     np.bitwise_and(status, running_mask, out=masked)
-                    np.not_equal(masked, RUNNING, out=wrong)
-                    if wrong.any():
+                    if masked.tobytes() != all_running:
+                        np.not_equal(masked, RUNNING, out=wrong)
                         axis = int(np.argmax(wrong))
                         fault = (f"drive {drives.node_ids[axis]} ({checks.names[axis]}): "
                                  f"{status_problem(status[axis], int(fatal[axis]))}")
                     elif oldest >= 1:
                         # a TPDO of cycle r reports the position sampled at SYNC r: the drive was
                         # then following the target of cycle r - 1
-                        np.subtract(received, 1, out=followed)
-                        np.bitwise_and(followed, history - 1, out=followed)
-                        followed *= axes_count
-                        followed += axes
+                        np.bitwise_and(received, history - 1, out=followed)
+                        followed += offsets
                         np.take(flat_sent, followed, out=expected)
                         np.subtract(actual, expected, out=error)
                         np.abs(error, out=error)
                         error /= counts_per_meter
                         np.maximum(worst, error, out=worst)
-                        if np.any(error > limits):
+                        np.greater(error, limits, out=exceeded)
+                        if exceeded.tobytes() != none_exceeded:
                             axis = int(np.argmax(error / limits))
                             fault = (f"drive {drives.node_ids[axis]} ({checks.names[axis]}): following error "
                                      f"{error[axis] * 1e3:.3f} mm exceeds {limits[axis] * 1e3:g} mm")
