@@ -4,7 +4,8 @@ The servo cycle's RPDOs and SYNC and the simulated drives' TPDOs each go as one 
 (one system call per peer instead of one per frame). Checked on real sockets: what a
 raw peer of the bus receives (one packet of n x 16 bytes, SocketCAN's can_frame each),
 what another process's connection hands over, what a malformed packet costs, and that
-the controller's send path keeps the retry rule and bus.log's record frame by frame.
+the controller's send path keeps the retry rule and bus.log a record of every frame; and that the
+cyclic reader decodes a packet of mixed frames in order, without python-can messages.
 """
 
 from __future__ import annotations
