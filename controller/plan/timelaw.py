@@ -111,60 +111,91 @@ def reachable_speed(v: float, length: float, limits: PathLimits) -> float:
     return v + max(change, 0.0)
 
 
+@dataclass(frozen=True)
+class SpeedBounds:
+    """Where the joints need the tool slower than the path's own limits allow
+    (`orthoglide.plan.joint_caps`): the path cut into pieces at `breaks` (every joint of the
+    path among them), each with a speed cap and the path acceleration and jerk it may use,
+    and a speed cap at each break (inf: none)."""
+
+    breaks: np.ndarray              # (m + 1,) arc lengths
+    caps: np.ndarray                # (m,) m/s
+    acceleration: np.ndarray        # (m,) m/s^2
+    jerk: np.ndarray                # (m,) m/s^3
+    at_breaks: np.ndarray           # (m + 1,) m/s
+
+
 def build_time_law(path: Path, limits: PathLimits, *, stops=None, feeds=None,
-                   holds: dict[int, float] | None = None) -> TimeLaw:
+                   holds: dict[int, float] | None = None, bounds: SpeedBounds | None = None) -> TimeLaw:
     """The time law over `path`: at rest at both ends and at the joints `stops` (default:
     the corners), holding still `holds[i]` s at joint i, each segment within its cap
-    (`feeds`, default the segments' feeds, bounded on arcs by `segment_caps`)."""
+    (`feeds`, default the segments' feeds, bounded on arcs by `segment_caps`) and, with
+    `bounds`, each piece of it within the joints' bounds too."""
     count = len(path.segments)
     stops = set(path.corners() if stops is None else stops) | {0, count}
     holds = holds or {}
     caps = segment_caps(path, [seg.feed for seg in path.segments] if feeds is None else feeds, limits)
-    lengths = np.diff(path.breaks) * (1.0 - REACH_MARGIN)
-    speed = np.empty(count + 1)
-    speed[0] = speed[count] = 0.0
-    speed[1:count] = np.minimum(caps[:-1], caps[1:])
+    if bounds is None:
+        breaks, joint_of, junction = path.breaks, np.arange(count + 1), np.full(count + 1, np.inf)
+        piece_limits = [limits] * count
+    else:
+        breaks = bounds.breaks
+        joint_of = np.searchsorted(breaks, path.breaks)
+        if not np.array_equal(breaks[np.minimum(joint_of, len(breaks) - 1)], path.breaks):
+            raise ValueError("the bounds' breaks must hold every joint of the path")
+        segment_of = np.searchsorted(path.breaks, breaks[:-1], side="right") - 1
+        caps = np.minimum(caps[segment_of], bounds.caps)
+        piece_limits = [PathLimits(min(limits.max_acceleration, a), min(limits.max_jerk, j))
+                        for a, j in zip(bounds.acceleration.tolist(), bounds.jerk.tolist())]
+        junction = bounds.at_breaks
+    pieces = len(breaks) - 1
+    stops = {int(joint_of[joint]) for joint in stops}
+    holds = {int(joint_of[joint]): hold for joint, hold in holds.items()}
+    lengths = np.diff(breaks) * (1.0 - REACH_MARGIN)
+    speed = np.empty(pieces + 1)
+    speed[0] = speed[pieces] = 0.0
+    speed[1:pieces] = np.minimum(np.minimum(caps[:-1], caps[1:]), junction[1:pieces])
     for joint in stops:
         speed[joint] = 0.0
-    for i in range(count - 1, -1, -1):              # backward: every segment can brake to its exit speed
+    for i in range(pieces - 1, -1, -1):             # backward: every piece can brake to its exit speed
         if speed[i] > speed[i + 1]:
-            speed[i] = min(speed[i], reachable_speed(speed[i + 1], lengths[i], limits))
-    for i in range(count):                          # forward: every segment can reach its exit speed
+            speed[i] = min(speed[i], reachable_speed(speed[i + 1], lengths[i], piece_limits[i]))
+    for i in range(pieces):                         # forward: every piece can reach its exit speed
         if speed[i + 1] > speed[i]:
-            speed[i + 1] = min(speed[i + 1], reachable_speed(speed[i], lengths[i], limits))
+            speed[i + 1] = min(speed[i + 1], reachable_speed(speed[i], lengths[i], piece_limits[i]))
     phase_start: list[float] = []
     phase_state: list[tuple[float, float, float, float]] = []
-    starts, arrivals = np.empty(count), np.empty(count + 1)
+    starts, arrivals = np.empty(pieces), np.empty(pieces + 1)
     now = 0.0
-    for i in range(count + 1):
+    for i in range(pieces + 1):
         arrivals[i] = now
         if holds.get(i, 0.0) > 0.0:
             phase_start.append(now)
-            phase_state.append((path.breaks[i], 0.0, 0.0, 0.0))
+            phase_state.append((breaks[i], 0.0, 0.0, 0.0))
             now += holds[i]
-        if i == count:
+        if i == pieces:
             break
         starts[i] = now
-        now = _segment_phases(path, i, speed, caps[i], limits, now, phase_start, phase_state)
+        now = _segment_phases(breaks, i, speed, caps[i], piece_limits[i], now, phase_start, phase_state)
     if not now <= MAX_JOB_DURATION:
         raise TimeLawError(f"the path takes {now:.6g} s at its feeds, more than MAX_JOB_DURATION, "
                            f"{MAX_JOB_DURATION:g} s (see the README's limits on input)")
     phase_start.append(now)                         # the end: at rest
     phase_state.append((path.length, 0.0, 0.0, 0.0))
-    return TimeLaw(np.array(phase_start), np.array(phase_state), starts, arrivals, now)
+    return TimeLaw(np.array(phase_start), np.array(phase_state), starts[joint_of[:-1]], arrivals[joint_of], now)
 
 
 FLAT_SPEED = 1e-6      # m/s: a segment whose ends' speeds differ less is crossed at constant speed if need be
 
 
-def _segment_phases(path: Path, i: int, speed: np.ndarray, cap: float, limits: PathLimits, now: float,
+def _segment_phases(breaks: np.ndarray, i: int, speed: np.ndarray, cap: float, limits: PathLimits, now: float,
                     phase_start: list, phase_state: list) -> float:
-    """Append segment i's phases (from time `now`); the time it ends. Where Ruckig finds no
+    """Append piece i's phases (from time `now`); the time it ends. Where Ruckig finds no
     monotonic move (a numerical edge the passes leave), lowers speed[i + 1]; or, on a
     segment so short that the passes let its speed change by under `FLAT_SPEED` (the
     nanometre lines left between two blends of a fine polygon), crosses it at speed[i]
     and starts the next segment at that speed."""
-    start, end = path.breaks[i], path.breaks[i + 1]
+    start, end = breaks[i], breaks[i + 1]
     if speed[i] == cap and speed[i + 1] == cap:
         phase_start.append(now)
         phase_state.append((start, cap, 0.0, 0.0))
@@ -182,7 +213,7 @@ def _segment_phases(path: Path, i: int, speed: np.ndarray, cap: float, limits: P
             phase_state.append((start, speed[i], 0.0, 0.0))
             return now + (end - start) / speed[i]
         if speed[i + 1] == 0.0:
-            raise TimeLawError(f"segment {i + 1}: no jerk-limited move along it ends at rest")
+            raise TimeLawError(f"the path from s = {start:.6g} m to {end:.6g} m: no jerk-limited move along it ends at rest")
         speed[i + 1] = 0.0 if speed[i + 1] < 1e-9 else 0.99 * speed[i + 1]
     phases = move.profiles[0][0]
     for duration, jerk, s, v, a in zip(phases.t, phases.j, phases.p, phases.v, phases.a):
