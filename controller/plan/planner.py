@@ -22,7 +22,8 @@ from orthoglide.config.job import Job
 from orthoglide.config.machine import Machine
 from orthoglide.model.path import ToolEvent
 from orthoglide.plan.blend import BlendedPath, blend_path
-from orthoglide.plan.timelaw import TimeLaw, build_time_law
+from orthoglide.plan import joint_caps
+from orthoglide.plan.timelaw import TimeLaw, build_time_law, segment_caps
 
 CSV_HEADER = ("t", "x", "y", "rho1", "rho2", "rho3", "kappa")
 LIMIT_TOLERANCE = 1e-6      # m: a joint this close to a soft limit is "on" it
@@ -128,23 +129,39 @@ def schedule_job(job: Job, strategy: str | None = None, *, step: float | None = 
                  time_scale: float = 1.0) -> Schedule:
     """The job's path, time law and table schedule; raises `PlanError`.
 
-    `time_scale` > 1 runs the whole job that many times slower, s'(t) = s(t / scale):
-    every axis slows down together and the poses along the path stay the same.
+    The time law keeps the joints' own limits along the path where the strategy's joints
+    are known before the timing (`fixed`, `optimal`: `joint_caps`); for `global`, whose
+    table schedule depends on the timing, from its first schedule, then planned once
+    again on the law so bounded. `time_scale` > 1 runs the whole job that many times
+    slower, s'(t) = s(t / scale): every axis slows down together and the poses along the
+    path stay the same.
     """
     machine = job.machine
     strategy = strategy or job.strategy
     if strategy not in ("fixed", "optimal", "least_norm", "global"):
         raise PlanError(f"unknown strategy '{strategy}'")
     blended, law = timed_path(job)
-    law = law.scaled(time_scale)
     step = step or machine.motion.cycle_time
-    count = sample_count(law.duration, step)
     if strategy == "optimal" and job.initial_table_position is not None:
         raise PlanError(f"optimal chooses the table position at every path point, the first included: "
                         f"initial_table_position ({job.initial_table_position:g} m) cannot be kept (the approach "
                         f"move takes the machine to the first pose); give it with fixed, least_norm or global")
-    first_xy = blended.path.point(law.sample(_times(law.duration, step, 0, 1))[0])
-    start = _start_table_position(job, first_xy)
+    start = _start_table_position(job, blended.path.point(law.sample(np.zeros(1))[0]))
+    if strategy in ("fixed", "optimal"):
+        law = _bounded_law(job, blended, _rho_at(job, strategy, start)) or law
+    schedule = _schedule(job, strategy, blended, law.scaled(time_scale), step, start)
+    if strategy == "global":
+        spline, law0 = schedule.spline, schedule.law
+        t_of_s = lambda s: np.interp(s, *_arc_length_times(law0, step))   # noqa: E731 (the first plan's timing)
+        bounded = _bounded_law(job, blended, lambda points, s: kin.inverse(machine.geometry, points, spline(t_of_s(s))))
+        if bounded is not None:
+            schedule = _schedule(job, strategy, blended, bounded.scaled(time_scale), step, start)
+    return schedule
+
+
+def _schedule(job: Job, strategy: str, blended: BlendedPath, law: TimeLaw, step: float, start: float) -> Schedule:
+    machine = job.machine
+    count = sample_count(law.duration, step)
     notes: list[str] = []
     events = tuple((_first_sample_at(law.arrivals[joint] - 1e-12, law.duration, step, count), event)
                    for joint, event in blended.events)
@@ -157,6 +174,31 @@ def schedule_job(job: Job, strategy: str | None = None, *, step: float | None = 
     elif strategy == "global":
         schedule = replace(schedule, spline=_global(schedule, notes))
     return replace(schedule, notes=tuple(notes))
+
+
+def _rho_at(job: Job, strategy: str, start: float):
+    """The strategy's joints at points of the plane (K, N, 2) -> (K, N, 3), as `joint_caps` asks for them."""
+    geometry = job.machine.geometry
+    if strategy == "fixed":
+        return lambda points, s: kin.inverse(geometry, points, np.full(points.shape[:-1], start))
+    return lambda points, s: kin.inverse(geometry, points, np.stack(
+        [redundancy.path_optimum(job.machine, row, job.objective) for row in points]))
+
+
+def _arc_length_times(law: TimeLaw, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """(s, t) at the law's samples, for t(s) by interpolation (at a stop, one of its instants)."""
+    t = sample_times(law.duration, step)
+    return law.sample(t)[0], t
+
+
+def _bounded_law(job: Job, blended: BlendedPath, rho_at) -> TimeLaw | None:
+    """The time law within the joints' bounds along the path (`joint_caps`); None where they need nothing."""
+    path, limits = blended.path, job.path_limits
+    caps = segment_caps(path, np.array([seg.feed for seg in path.segments]), limits)
+    bounds = joint_caps.speed_bounds(path, rho_at, job.machine, limits, caps, blended.stops)
+    if bounds is None:
+        return None
+    return build_time_law(path, limits, stops=blended.stops, holds=blended.holds, bounds=bounds)
 
 
 def _first_sample_at(time: float, duration: float, step: float, count: int) -> int:
