@@ -45,7 +45,7 @@ def test_check_lists_every_problem_and_exits_2(job_files, capsys):
                               "waypoint_interval:": "waypoint_interval: 0.005",
                               "slider_b: {min": "slider_b: {min: 0.0, max: 1.5, max_velocity: 0.01, "
                                                 "max_acceleration: 20.0, max_jerk: 500.0}"})
-    path = job_files(PAPER_JOB_TEXT, machine)
+    path = job_files(PAPER_JOB_TEXT.replace("optimal", "least_norm"), machine)   # its time law knows no joint limits
     assert main(["check", str(path)]) == 2
     out = capsys.readouterr().out
     assert "NOT OK: 2 problems" in out

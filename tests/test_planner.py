@@ -6,7 +6,7 @@ import pytest
 from orthoglide.model import kinematics as kin
 from orthoglide.plan import redundancy
 from orthoglide.config.job import STRATEGIES, load_job
-from orthoglide.plan.planner import PlanError, dynamic_problems, plan_job, read_csv, write_csv
+from orthoglide.plan.planner import PlanError, dynamic_problems, plan_job, read_csv, schedule_job, write_csv
 from orthoglide.plan.timelaw import build_time_law
 
 from conftest import PAPER_JOB, PAPER_JOB_TEXT, machine_text
@@ -20,7 +20,7 @@ def plans(job):
 @pytest.mark.parametrize("strategy", STRATEGIES)
 def test_every_strategy_keeps_the_tool_on_the_path_to_1e_9(job, plans, strategy):
     plan = plans[strategy]
-    law = build_time_law(job.path, job.path_limits)
+    law = schedule_job(job, strategy).law           # the strategy's own: optimal's keeps the joints' bounds
     expected = job.path.point(law.sample(plan.t)[0])
     tool = kin.forward(job.machine.geometry, plan.rho, plan.assembly)
     assert np.max(np.linalg.norm(tool - expected, axis=1)) < 1e-9
@@ -146,16 +146,18 @@ def test_global_is_never_worse_than_least_norm(plans):
     assert plans["global"].kappa.max() <= plans["least_norm"].kappa.max() + 1e-12
 
 
-def test_global_is_feasible_where_optimal_is_not(job_files):
+def test_global_keeps_the_feed_where_optimal_must_slow_down(job_files):
     machine = machine_text(**{"table:    {min": "table:    {min: -1.0, max: 1.0, max_velocity: 0.12, "
                                                  "max_acceleration: 0.5, max_jerk: 100.0}"})
     job = load_job(job_files(PAPER_JOB_TEXT, machine))
     optimal = plan_job(job, "optimal")
-    assert any("table velocity" in p for p in dynamic_problems(optimal, job.machine))
+    assert not dynamic_problems(optimal, job.machine)            # its time law keeps the table's limits
+    assert optimal.t[-1] > 1.2 * 10.0                             # by slowing down where the table cannot follow
     glob = plan_job(job, "global")
     v, a = _fd_velocity_acceleration(glob)
     assert v <= 0.12 * (1 + 1e-6) and a <= 0.5 * (1 + 1e-3)
     assert not [p for p in dynamic_problems(glob, job.machine) if p.startswith("table")]
+    assert glob.t[-1] == pytest.approx(10.0)
     assert glob.kappa.max() <= plan_job(job, "least_norm").kappa.max() + 1e-12
     assert glob.kappa.max() < plan_job(job, "fixed").kappa.max()
 
