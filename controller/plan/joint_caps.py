@@ -36,7 +36,8 @@ from orthoglide.model.path import Arc, Path
 from orthoglide.model.profile import PathLimits
 from orthoglide.plan.timelaw import SpeedBounds
 
-GRID_STEP = 2e-3        # m: nodes along each segment at most this far apart (the ends always)
+GRID_STEP = 1e-2        # m: nodes along each segment at most this far apart (the ends always); the
+                        # joints vary over the links' length, the path's curvature is taken exactly
 STENCIL = 1e-3          # m: the step of the differences in the plane (the joints vary over the links' length)
 MARGIN = 0.9            # of each limit the bounds aim at: room for the setpoint stage's interpolation
 SHARE = 0.5             # of a joint's acceleration and jerk the path's own s'' and s''' may take at most

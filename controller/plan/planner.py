@@ -181,8 +181,14 @@ def _rho_at(job: Job, strategy: str, start: float):
     geometry = job.machine.geometry
     if strategy == "fixed":
         return lambda points, s: kin.inverse(geometry, points, np.full(points.shape[:-1], start))
-    return lambda points, s: kin.inverse(geometry, points, np.stack(
-        [redundancy.path_optimum(job.machine, row, job.objective) for row in points]))
+
+    def optimal(points: np.ndarray, s: np.ndarray) -> np.ndarray:
+        # each node's stencil points one after the other: a path whose neighbours are close, as
+        # `path_optimum` wants it (its Newton steps between anchors then converge)
+        sequence = points.swapaxes(0, 1).reshape(-1, 2)
+        table = redundancy.path_optimum(job.machine, sequence, job.objective).reshape(points.shape[1], -1).T
+        return kin.inverse(geometry, points, table)
+    return optimal
 
 
 def _arc_length_times(law: TimeLaw, step: float) -> tuple[np.ndarray, np.ndarray]:
