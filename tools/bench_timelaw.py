@@ -7,7 +7,10 @@ where the limits allow the feed), the blends' deviation from the programmed path
 the tolerance, and how long reading, blending and timing took; then the same for programs
 of 25,000 to 200,000 lines, to show the cost is proportional to the length. The baseline,
 in the same run, is the same program with every corner an exact stop (G61), where it is
-short enough to time in a few seconds.
+short enough to time in a few seconds. Last, the joints' own limits in the time law: the CAM
+pocket (`config/jobs/cam-pocket.yaml`) with `optimal` and `global` checked as `check` does, with
+the time law's joint bounds (`orthoglide.plan.joint_caps`) and, as the baseline in the same run,
+without them (the law of the tool's limits alone; the setpoint stage then slows the whole job).
 
     .venv/bin/python tools/bench_timelaw.py [--machine config/machine.yaml]
 """
@@ -15,6 +18,7 @@ short enough to time in a few seconds.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import resource
 import time
@@ -26,8 +30,11 @@ from orthoglide.config.machine import load_machine
 from orthoglide.data import shipped
 from orthoglide.model.path import Path
 from orthoglide.model.profile import PathLimits
+from orthoglide.config.job import load_job
+from orthoglide.plan import planner
 from orthoglide.plan.blend import blend_path
 from orthoglide.plan.timelaw import build_time_law
+from orthoglide.run.checks import checked_stream
 
 
 def circle_program(chords: int, feed_mm_min: float, mode: str = "") -> str:
@@ -71,6 +78,25 @@ def row(name: str, m: dict) -> str:
             f"{m['merged']:7d} {m['stops']:5d} {m['read']:6.2f} {m['plan']:6.2f}")
 
 
+def joint_bounds_figures(job_file: str, strategy: str, bounded: bool) -> str:
+    """`check`'s first pass of the job: time scale, stretch against the law of the tool's limits
+    alone, the path's duration and the time it took; `bounded` False plans without the joints' bounds."""
+    job = dataclasses.replace(load_job(job_file), strategy=strategy)
+    real = planner._bounded_law
+    if not bounded:
+        planner._bounded_law = lambda *args: None
+    try:
+        began = time.perf_counter()
+        check, _ = checked_stream(job, job.machine.home)
+        took = time.perf_counter() - began
+    finally:
+        planner._bounded_law = real
+    ideal = planner.timed_path(job)[1].duration
+    path = check.path_duration
+    return (f"{strategy:8s} {'joint bounds' if bounded else 'whole-job slow-down':20s} time scale {check.time_scale:6.4f}  "
+            f"path {path:7.3f} s, {100 * (path / ideal - 1):+6.2f} % against the tool's law ({ideal:.3f} s)  {took:5.2f} s")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--machine", default=str(shipped("machine.yaml")))
@@ -91,6 +117,10 @@ def main() -> None:
         print(row(f"wavy 0.5 mm lines, {count}, F6000", measure(wavy_program(count, 6000), machine)))
     for count in (25_000, 50_000, 100_000, 200_000):
         print(row(f"circle 0.2 m, {count} chords", measure(circle_program(count, 3000), machine)))
+    print("the joints' own limits, config/jobs/cam-pocket.yaml (baseline: the whole-job slow-down):")
+    for strategy in ("optimal", "global"):
+        for bounded in (False, True):
+            print(joint_bounds_figures(str(shipped("jobs/cam-pocket.yaml")), strategy, bounded))
     print(f"peak memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 
 
