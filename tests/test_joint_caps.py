@@ -5,14 +5,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from conftest import machine_text
+from conftest import PAPER_JOB_TEXT, machine_text
 from orthoglide.config.job import load_job
 from orthoglide.data import shipped
 from orthoglide.model import kinematics as kin
 from orthoglide.model.differences import differences
 from orthoglide.model.path import Arc, Line, Path
 from orthoglide.plan import joint_caps
-from orthoglide.plan.planner import plan_job, schedule_job, timed_path
+from orthoglide.plan.planner import PlanError, plan_job, schedule_job, timed_path
 from orthoglide.plan.timelaw import segment_caps, speed_change_distance
 from orthoglide.run.checks import checked_stream
 
@@ -127,3 +127,11 @@ def test_the_cam_pocket_needs_no_whole_job_slow_down(strategy):
     check, _ = checked_stream(job, job.machine.home)
     assert check.time_scale == 1.0
     assert check.stretch < 1e-4                                    # the cycles' rounding only
+
+
+def test_a_path_the_joints_bounds_would_make_eight_times_longer_is_refused(job_files):
+    machine = machine_text(**{"table:    {min": "table:    {min: -1.0, max: 1.0, max_velocity: 0.0001, "
+                                                 "max_acceleration: 5.0, max_jerk: 100.0}"})
+    job = load_job(job_files(PAPER_JOB_TEXT, machine))
+    with pytest.raises(PlanError, match="the joints' limits need the path to take .* more than 8 times"):
+        plan_job(job)

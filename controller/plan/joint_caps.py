@@ -43,6 +43,8 @@ MARGIN = 0.9            # of each limit the bounds aim at: room for the setpoint
 SHARE = 0.5             # of a joint's acceleration and jerk the path's own s'' and s''' may take at most
 JUMP = 0.75             # largest third backward difference of a unit step of acceleration, times the cycle
 LEVEL = 1.25            # cells whose bounds lie within this factor of each other make one piece
+MAX_SLOW_DOWN = 8.0     # a path the bounds make longer than this many times is refused, as the setpoint
+                        # stage refuses a whole-job slow-down past its MAX_TIME_SCALE
 FASTEST = 1e3           # m/s: above any feed; a bound this high is no bound
 
 

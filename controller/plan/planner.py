@@ -148,12 +148,12 @@ def schedule_job(job: Job, strategy: str | None = None, *, step: float | None = 
                         f"move takes the machine to the first pose); give it with fixed, least_norm or global")
     start = _start_table_position(job, blended.path.point(law.sample(np.zeros(1))[0]))
     if strategy in ("fixed", "optimal"):
-        law = _bounded_law(job, blended, _rho_at(job, strategy, start)) or law
+        law = _bounded_law(job, blended, law, _rho_at(job, strategy, start)) or law
     schedule = _schedule(job, strategy, blended, law.scaled(time_scale), step, start)
     if strategy == "global":
         spline, law0 = schedule.spline, schedule.law
         t_of_s = lambda s: np.interp(s, *_arc_length_times(law0, step))   # noqa: E731 (the first plan's timing)
-        bounded = _bounded_law(job, blended, lambda points, s: kin.inverse(machine.geometry, points, spline(t_of_s(s))))
+        bounded = _bounded_law(job, blended, law, lambda points, s: kin.inverse(machine.geometry, points, spline(t_of_s(s))))
         if bounded is not None:
             schedule = _schedule(job, strategy, blended, bounded.scaled(time_scale), step, start)
     return schedule
@@ -197,14 +197,20 @@ def _arc_length_times(law: TimeLaw, step: float) -> tuple[np.ndarray, np.ndarray
     return law.sample(t)[0], t
 
 
-def _bounded_law(job: Job, blended: BlendedPath, rho_at) -> TimeLaw | None:
-    """The time law within the joints' bounds along the path (`joint_caps`); None where they need nothing."""
+def _bounded_law(job: Job, blended: BlendedPath, unbounded: TimeLaw, rho_at) -> TimeLaw | None:
+    """The time law within the joints' bounds along the path (`joint_caps`); None where they need
+    nothing. Refused past `joint_caps.MAX_SLOW_DOWN` times the `unbounded` law's duration."""
     path, limits = blended.path, job.path_limits
     caps = segment_caps(path, np.array([seg.feed for seg in path.segments]), limits)
     bounds = joint_caps.speed_bounds(path, rho_at, job.machine, limits, caps, blended.stops)
     if bounds is None:
         return None
-    return build_time_law(path, limits, stops=blended.stops, holds=blended.holds, bounds=bounds)
+    bounded = build_time_law(path, limits, stops=blended.stops, holds=blended.holds, bounds=bounds)
+    if bounded.duration > joint_caps.MAX_SLOW_DOWN * unbounded.duration:
+        raise PlanError(f"the joints' limits need the path to take {bounded.duration:.6g} s, more than "
+                        f"{joint_caps.MAX_SLOW_DOWN:g} times its {unbounded.duration:.6g} s at the tool's limits; "
+                        "lower the feed or move the path where the joints can follow it")
+    return bounded
 
 
 def _first_sample_at(time: float, duration: float, step: float, count: int) -> int:
