@@ -87,7 +87,10 @@ def test_the_paper_job_plans_with_every_objective_and_optimal_is_best_per_point(
     assert plan.objective == objective.name
     mine = cost(objective, job.machine, plan.xy, plan.rho)
     kappa_plan = plan_job(paper, "optimal", step=0.05)
-    theirs = cost(objective, job.machine, kappa_plan.xy, kappa_plan.rho)
+    # at the same points (the time laws differ where the joints' bounds do): kappa's optimum there
+    kappa_rho = kin.inverse(job.machine.geometry, plan.xy,
+                            redundancy.path_optimum(job.machine, plan.xy, paper.objective))
+    theirs = cost(objective, job.machine, plan.xy, kappa_rho)
     assert np.all(mine <= theirs * (1 + 1e-9))
     if objective.name == "manipulability":        # w pulls towards the parallel singularity margin
         assert plan.manipulability.min() > kappa_plan.manipulability.max()

@@ -97,7 +97,8 @@ def test_controlled_stop_reaches_rest(job, stream):
 def tight_job(job_files, velocity):
     machine = machine_text(**{"slider_b: {min": f"slider_b: {{min: 0.0, max: 1.5, max_velocity: {velocity}, "
                                                 "max_acceleration: 20.0, max_jerk: 500.0}"})
-    return load_job(job_files(PAPER_JOB_TEXT, machine))
+    # least_norm: its time law knows no joint limits, so the setpoint stage slows the whole job
+    return load_job(job_files(PAPER_JOB_TEXT.replace("optimal", "least_norm"), machine))
 
 
 def test_too_tight_limits_slow_the_whole_job_down_consistently(job_files):

@@ -18,8 +18,9 @@ k_before): the joint's acceleration steps by that times s'^2, which the plan's t
 differences at the cycle see as a jerk of up to `JUMP` times the step over the cycle time;
 the speed at such a junction is bounded for it.
 
-Each joint's acceleration and jerk are shared: the path's own s'' and s''' take at most
-`SHARE` of them (times |rho'|, lowering the path's limits where |rho'| is large), the rest
+Where a joint keeps its limits at the segment's cap with the path's own acceleration and
+jerk, nothing is bounded; elsewhere each joint's acceleration and jerk are shared: the
+path's own s'' and s''' take at most `SHARE` of them (times |rho'|, lowering the path's limits where |rho'| is large), the rest
 is the curvature terms'. Nodes every `GRID_STEP` along each segment give the bounds per
 cell; cells of one level (within `LEVEL` of each other) become one piece of the time law,
 so that the slow-down is where the joints need it and nowhere else.
@@ -141,6 +142,11 @@ def speed_bounds(path: Path, rho_at, machine: Machine, limits: PathLimits, segme
     budget = jerk - p1 * path_j[:, None]
     cap = np.minimum(cap, np.min(largest_speed(3 * p2 * path_a[:, None], 0.0, p3, budget), axis=1))
     cap = np.minimum(cap, segment_caps[cell_segment])
+    # a cell whose joints keep their limits at its segment's cap with the path's own limits needs no share
+    v, a, j = segment_caps[cell_segment][:, None], limits.max_acceleration, limits.max_jerk
+    free = np.all((p1 * v <= velocity) & (p2 * v * v + p1 * a <= acceleration)
+                  & (p3 * v ** 3 + 3 * p2 * v * a + p1 * j <= jerk), axis=1)
+    cap[free], path_a[free], path_j[free] = segment_caps[cell_segment][free], a, j
     # junctions: the joints' acceleration steps where the curvature does
     inner = np.flatnonzero(segment[1:] != segment[:-1]) + 1     # first node of each segment after the first
     joint = segment[inner]                                      # the path's joint there
