@@ -135,3 +135,22 @@ def test_a_path_the_joints_bounds_would_make_eight_times_longer_is_refused(job_f
     job = load_job(job_files(PAPER_JOB_TEXT, machine))
     with pytest.raises(PlanError, match="the joints' limits need the path to take .* more than 8 times"):
         plan_job(job)
+
+
+def test_the_bounds_taken_block_by_block_are_those_of_the_whole_path(monkeypatch):
+    """Blocks of 5 nodes (every junction and cell at some block's edge) give the bounds of one
+    block, to the bit, with the table held (a strategy whose joints do not depend on the block)."""
+    job = load_job(CAM_POCKET)
+    blended, _ = timed_path(job)
+    path, limits = blended.path, job.path_limits
+    caps = segment_caps(path, np.array([seg.feed for seg in path.segments]), limits)
+
+    def bounds():
+        return joint_caps.speed_bounds(path, _fixed(job.machine, 0.1), job.machine, limits, caps, blended.stops)
+
+    whole = bounds()
+    monkeypatch.setattr(joint_caps, "NODE_BLOCK", 5)
+    pieces = bounds()
+    assert whole is not None and len(whole.caps) > 10 and np.any(np.isfinite(whole.at_breaks[1:-1]))
+    for name in ("breaks", "caps", "acceleration", "jerk", "at_breaks"):
+        assert np.array_equal(getattr(pieces, name), getattr(whole, name)), name

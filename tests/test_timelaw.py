@@ -88,3 +88,18 @@ def test_time_scaling_runs_the_same_law_slower():
     np.testing.assert_allclose(s2, s, atol=1e-15)
     np.testing.assert_allclose(v2, v / 2, atol=1e-15)
     np.testing.assert_allclose(a2, a / 4, atol=1e-15)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.7])
+def test_time_at_is_the_inverse_of_the_law_and_leaves_a_stop_when_the_tool_does(scale):
+    """A square with exact stops and a hold: t -> s -> t where the tool moves, and at a joint the
+    instant it leaves (its arrival plus the hold), whatever the law's time scale."""
+    square = [(0, 0), (0.2, 0), (0.2, 0.2), (0, 0.2), (0, 0)]
+    path = Path(tuple(Line(a, b, 0.1) for a, b in zip(square[:-1], square[1:])))
+    law = build_time_law(path, LIMITS, holds={2: 0.5}).scaled(scale)
+    t = np.linspace(0.0, law.duration, 20001)
+    s, v, _ = law.sample(t)
+    moving = v > 1e-3
+    np.testing.assert_allclose(law.time_at(s[moving]), t[moving], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(law.time_at(path.breaks[1:4]), law.starts[1:4], rtol=0, atol=1e-12)
+    assert law.starts[2] == pytest.approx(law.arrivals[2] + 0.5 * scale)

@@ -111,6 +111,9 @@ def joint_limits(machine: Machine) -> np.ndarray:
     return machine.limits * keep[:, None] * MARGIN
 
 
+NODE_BLOCK = 4096       # nodes whose stencils are evaluated together: memory bounded by the block, not the path
+
+
 def speed_bounds(path: Path, rho_at, machine: Machine, limits: PathLimits, segment_caps: np.ndarray,
                  stops, step: float = GRID_STEP) -> SpeedBounds | None:
     """The pieces of `path` where the joints need the tool slower than `segment_caps` and `limits`
@@ -118,19 +121,44 @@ def speed_bounds(path: Path, rho_at, machine: Machine, limits: PathLimits, segme
 
     `rho_at(points, s)` gives the strategy's joints at points of the plane, (K, N, 2) -> (K, N, 3),
     near the path's nodes at arc lengths s (N,), each of the K rows a path-like sequence (the
-    nodes moved by one offset of the stencil).
+    nodes moved by one offset of the stencil). The nodes are taken `NODE_BLOCK` at a time (with
+    the two before and the one after that the differences along the path and the junctions
+    look at), so that what is held is a few numbers per cell, whatever the path's length.
     """
     s, segment = path_nodes(path, step)
+    curvature = signed_curvature(path)
+    at_breaks = np.full(len(path.segments) + 1, np.inf)
+    moving = np.ones(len(path.segments) + 1, bool)
+    moving[list(stops)] = False
+    cells = [_block_cells(path, rho_at, machine, limits, segment_caps, s, segment, curvature, moving, at_breaks,
+                          first, min(len(s), first + NODE_BLOCK), step)
+             for first in range(0, len(s), NODE_BLOCK)]
+    cell_end, cell_segment, cap, path_a, path_j = (np.concatenate(column) for column in zip(*cells))
+    binds = ((cap < segment_caps[cell_segment]) | (path_a < limits.max_acceleration)
+             | (path_j < limits.max_jerk))
+    caps_of = np.minimum(segment_caps[:-1], segment_caps[1:]) if len(segment_caps) > 1 else np.zeros(0)
+    if not binds.any() and not np.any(at_breaks[1:-1] < caps_of):
+        return None
+    return _pieces(path, cell_end, cell_segment, cap, path_a, path_j, limits, segment_caps, at_breaks)
+
+
+def _block_cells(path: Path, rho_at, machine: Machine, limits: PathLimits, segment_caps: np.ndarray, s: np.ndarray,
+                 segment: np.ndarray, curvature: np.ndarray, moving: np.ndarray, at_breaks: np.ndarray,
+                 first: int, stop: int, step: float) -> tuple[np.ndarray, ...]:
+    """(end, segment, cap, path acceleration, path jerk) of the cells that start at nodes first ..
+    stop - 1 (a cell: two nodes of one segment); the junctions at those nodes into `at_breaks`."""
+    low, high = max(0, first - 2), min(len(s), stop + 1)
+    s, segment = s[low:high], segment[low:high]
     d = joint_derivatives(lambda points: rho_at(points, s), path.point(s), path.tangent(s))
-    kappa = signed_curvature(path)[segment][:, None]
+    kappa = curvature[segment][:, None]
     velocity, acceleration, jerk = joint_limits(machine)
     with np.errstate(invalid="ignore"):
         same = segment[1:] == segment[:-1]              # cells: pairs of nodes of one segment
         third = np.abs(np.diff(d.along2, axis=0)) / np.maximum(np.diff(s), step)[:, None]
-        first = np.abs(d.along)
+        first_order = np.abs(d.along)
         second = np.abs(d.along2 + kappa * d.across)
         third_node = 3 * np.abs(kappa * d.mixed) + kappa ** 2 * np.abs(d.along)
-        p1, p2 = np.maximum(first[1:], first[:-1])[same], np.maximum(second[1:], second[:-1])[same]
+        p1, p2 = np.maximum(first_order[1:], first_order[:-1])[same], np.maximum(second[1:], second[:-1])[same]
         p3 = (np.maximum(third_node[1:], third_node[:-1]) + third)[same]
     # NaN (a stencil point out of reach or out of the limits) bounds nothing here: the setpoint stage still checks
     p1, p2, p3 = (np.nan_to_num(p, nan=0.0) for p in (p1, p2, p3))
@@ -148,24 +176,21 @@ def speed_bounds(path: Path, rho_at, machine: Machine, limits: PathLimits, segme
                   & (p3 * v ** 3 + 3 * p2 * v * a + p1 * j <= jerk), axis=1)
     cap[free], path_a[free], path_j[free] = segment_caps[cell_segment][free], a, j
     # junctions: the joints' acceleration steps where the curvature does
-    inner = np.flatnonzero(segment[1:] != segment[:-1]) + 1     # first node of each segment after the first
+    cell_first = np.flatnonzero(same)                   # each cell's first node (in the block)
+    inner = np.flatnonzero(segment[1:] != segment[:-1]) + 1     # first node of a segment after the first
+    inner = inner[(inner + low >= first) & (inner + low < stop)]
     joint = segment[inner]                                      # the path's joint there
-    at_breaks = np.full(len(path.segments) + 1, np.inf)
-    moving = ~np.isin(joint, list(stops))
-    inner, joint = inner[moving], joint[moving]
-    step_rho = np.nan_to_num(np.abs(d.across[inner] * (kappa[inner] - kappa[inner - 1])), nan=0.0)
-    before, after = np.searchsorted(np.flatnonzero(same), inner - 1), np.searchsorted(np.flatnonzero(same), inner)
-    sides = np.stack([before - 1, after]).clip(0, len(cap) - 1)   # the cells on either side
-    q1, q2, q3 = (np.max(p[sides], axis=0) for p in (p1, p2, p3))
-    qa, qj = np.min(path_a[sides], axis=0), np.min(path_j[sides], axis=0)
-    at_breaks[joint] = np.min(largest_speed(3 * q2 * qa[:, None], JUMP * step_rho / machine.motion.cycle_time, q3,
-                                            jerk - q1 * qj[:, None]), axis=1)
-    binds = ((cap < segment_caps[cell_segment]) | (path_a < limits.max_acceleration)
-             | (path_j < limits.max_jerk))
-    caps_of = np.minimum(segment_caps[:-1], segment_caps[1:]) if len(segment_caps) > 1 else np.zeros(0)
-    if not binds.any() and not np.any(at_breaks[1:-1] < caps_of):
-        return None
-    return _pieces(path, s[1:][same], cell_segment, cap, path_a, path_j, limits, segment_caps, at_breaks)
+    inner, joint = inner[moving[joint]], joint[moving[joint]]
+    if len(inner):
+        step_rho = np.nan_to_num(np.abs(d.across[inner] * (kappa[inner] - kappa[inner - 1])), nan=0.0)
+        before, after = np.searchsorted(cell_first, inner - 1), np.searchsorted(cell_first, inner)
+        sides = np.stack([before - 1, after]).clip(0, len(cap) - 1)   # the cells on either side
+        q1, q2, q3 = (np.max(p[sides], axis=0) for p in (p1, p2, p3))
+        qa, qj = np.min(path_a[sides], axis=0), np.min(path_j[sides], axis=0)
+        at_breaks[joint] = np.min(largest_speed(3 * q2 * qa[:, None], JUMP * step_rho / machine.motion.cycle_time,
+                                                q3, jerk - q1 * qj[:, None]), axis=1)
+    mine = (cell_first + low >= first) & (cell_first + low < stop)
+    return s[1:][same][mine], cell_segment[mine], cap[mine], path_a[mine], path_j[mine]
 
 
 def _level(value: np.ndarray, reference: np.ndarray) -> np.ndarray:

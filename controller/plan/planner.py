@@ -152,8 +152,8 @@ def schedule_job(job: Job, strategy: str | None = None, *, step: float | None = 
     schedule = _schedule(job, strategy, blended, law.scaled(time_scale), step, start)
     if strategy == "global":
         spline, law0 = schedule.spline, schedule.law
-        t_of_s = lambda s: np.interp(s, *_arc_length_times(law0, step))   # noqa: E731 (the first plan's timing)
-        bounded = _bounded_law(job, blended, law, lambda points, s: kin.inverse(machine.geometry, points, spline(t_of_s(s))))
+        bounded = _bounded_law(job, blended, law,        # the table where the first plan has it at each s
+                               lambda points, s: kin.inverse(machine.geometry, points, spline(law0.time_at(s))))
         if bounded is not None:
             schedule = _schedule(job, strategy, blended, bounded.scaled(time_scale), step, start)
     return schedule
@@ -189,12 +189,6 @@ def _rho_at(job: Job, strategy: str, start: float):
         table = redundancy.path_optimum(job.machine, sequence, job.objective).reshape(points.shape[1], -1).T
         return kin.inverse(geometry, points, table)
     return optimal
-
-
-def _arc_length_times(law: TimeLaw, step: float) -> tuple[np.ndarray, np.ndarray]:
-    """(s, t) at the law's samples, for t(s) by interpolation (at a stop, one of its instants)."""
-    t = sample_times(law.duration, step)
-    return law.sample(t)[0], t
 
 
 def _bounded_law(job: Job, blended: BlendedPath, unbounded: TimeLaw, rho_at) -> TimeLaw | None:

@@ -68,6 +68,23 @@ class TimeLaw:
         a = a0 + dt * j
         return s, v / k, a / (k * k)
 
+    def time_at(self, s: np.ndarray) -> np.ndarray:
+        """The instant the tool is at arc length s (at a stop, when it leaves): the inverse of
+        `sample`'s s(t), by bisection in the constant-jerk phase that holds s."""
+        s = np.clip(np.asarray(s, dtype=float), 0.0, float(self.phase_state[-1, 0]))
+        index = np.clip(np.searchsorted(self.phase_state[:, 0], s, side="right") - 1, 0, len(self.phase_start) - 1)
+        s0, v0, a0, j = self.phase_state[index].T
+        length = np.diff(np.r_[self.phase_start, self.phase_start[-1]])[index] / self.time_scale
+        low, high = np.zeros(len(s)), length
+        for _ in range(TIME_AT_BISECTIONS):
+            dt = 0.5 * (low + high)
+            short = s0 + dt * (v0 + dt * (a0 / 2 + dt * j / 6)) < s
+            low, high = np.where(short, dt, low), np.where(short, high, dt)
+        return (self.phase_start[index] / self.time_scale + high) * self.time_scale
+
+
+TIME_AT_BISECTIONS = 64     # a phase of 8 h (a cruise) halved 64 times: 2e-15 s
+
 
 def segment_caps(path: Path, feeds: np.ndarray, limits: PathLimits) -> np.ndarray:
     """Each segment's speed bound: its feed, and on arcs the sideways acceleration and jerk."""
