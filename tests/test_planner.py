@@ -305,3 +305,21 @@ def test_the_basin_search_of_no_bracket_is_empty():
 
     x, value = redundancy._basin_minima(cost, np.zeros(0), np.zeros(0), 40)
     assert x.shape == value.shape == (0,)
+
+
+def test_the_optimum_near_a_known_one_is_the_full_searchs(job):
+    """Points a millimetre around path points, from those points' optima: the global search's optimum
+    at each (the path's several-minima circle included, where a jump sits between basins)."""
+    machine = job.machine
+    for centre in (job.path.point(np.linspace(0.0, job.path.length, 400)),
+                   0.6 * np.column_stack([np.cos(np.linspace(0, 6.3, 400)), np.sin(np.linspace(0, 6.3, 400))]) + [0.1, 0.4]):
+        start = redundancy.per_point_optimum(machine, centre)
+        rng = np.random.default_rng(3)
+        near = centre + rng.uniform(-1.4e-3, 1.4e-3, centre.shape)
+        got = redundancy.optimum_near(machine, near, start)
+        full = redundancy.per_point_optimum(machine, near)
+        reachable = np.isfinite(full)
+        np.testing.assert_array_equal(np.isfinite(got), reachable)
+        c_got = redundancy.admissible_cost(machine, near[reachable], got[reachable])[0]
+        c_full = redundancy.admissible_cost(machine, near[reachable], full[reachable])[0]
+        assert np.all(c_got <= c_full * (1 + 1e-9)), np.max(c_got / c_full)

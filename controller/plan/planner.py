@@ -183,11 +183,12 @@ def _rho_at(job: Job, strategy: str, start: float):
         return lambda points, s: kin.inverse(geometry, points, np.full(points.shape[:-1], start))
 
     def optimal(points: np.ndarray, s: np.ndarray) -> np.ndarray:
-        # each node's stencil points one after the other: a path whose neighbours are close, as
-        # `path_optimum` wants it (its Newton steps between anchors then converge)
-        sequence = points.swapaxes(0, 1).reshape(-1, 2)
-        table = redundancy.path_optimum(job.machine, sequence, job.objective).reshape(points.shape[1], -1).T
-        return kin.inverse(geometry, points, table)
+        # the nodes (row 0: the stencil's centres) along the path, then each stencil point from
+        # its centre's optimum, a millimetre or so away
+        centre = redundancy.path_optimum(job.machine, points[0], job.objective)
+        around = redundancy.optimum_near(job.machine, points[1:].reshape(-1, 2),
+                                         np.tile(centre, len(points) - 1), job.objective)
+        return kin.inverse(geometry, points, np.concatenate([centre, around]).reshape(points.shape[:-1]))
     return optimal
 
 

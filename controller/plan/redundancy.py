@@ -139,6 +139,19 @@ def _path_chunk(machine: Machine, xy: np.ndarray, objective: Objective, every: i
     return best
 
 
+def optimum_near(machine: Machine, xy: np.ndarray, start: np.ndarray, objective: Objective = KAPPA) -> np.ndarray:
+    """The per-point optimum at points xy, each close to a point whose optimum is `start` (a
+    stencil around a path's points): Newton's method from there, the full search wherever
+    it does not converge to an interior minimum."""
+    def f(which: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return admissible_cost(machine, np.tile(xy[which], (len(x) // len(which), 1)), x, objective)[0]
+
+    found, _, ok = _newton(f, start)
+    if not ok.all():
+        found[~ok] = per_point_optimum(machine, xy[~ok], objective)
+    return found
+
+
 def _line(anchors: np.ndarray, best: np.ndarray, points: np.ndarray) -> np.ndarray:
     """The optima of the anchors on either side of each point joined by a line, at the point."""
     gap = np.searchsorted(anchors, points) - 1
