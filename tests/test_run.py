@@ -320,7 +320,7 @@ def at_pause(directory, then, seen):
     def act(sims):
         try:
             resume(sims)
-        except ControlError:                 # the run has ended: nothing more to wait for
+        except (ControlError, StopIteration):    # the run has ended (or ends as it is asked): nothing to wait for
             pass
 
     def resume(sims):
