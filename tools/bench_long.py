@@ -36,6 +36,7 @@ LENGTHS = {"10s": 10.0, "10min": 600.0, "30min": 1800.0, "1h": 3600.0, "8h": 8 *
 TURN_SECONDS = 10.0           # the paper's circle: one turn in 10 s
 MAX_TURNS = 100               # a circle entry turns at most this many times
 GOALS = {"memory MB": 300.0, "1h s": 20.0, "gcode s": 30.0}
+CHECK_SAMPLE = 0.5            # s between two samples of a check's memory (a sample reads all of /proc: not free)
 
 
 def circle_job(directory: Path, seconds: float, strategy: str) -> Path:
@@ -72,14 +73,14 @@ def measure(job: Path) -> tuple[float, float, float, int, str]:
     """(wall s, peak MB of its processes together, peak resident MB of the largest, exit status,
     last line) of `orthoglide check JOB` in a child (the only child of this process: ru_maxrss
     of the children is the largest's peak); the check forks a planner, so the processes
-    together are sampled every 0.1 s, each shared page counted once (`session_pss_mb`)."""
+    together are sampled every `CHECK_SAMPLE`, each shared page counted once (`session_pss_mb`)."""
     start = time.perf_counter()
     check = subprocess.Popen([sys.executable, "-m", "orthoglide", "check", str(job)], stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, text=True, start_new_session=True)
     together = 0.0
     while check.poll() is None:
         together = max(together, session_pss_mb(check.pid))
-        time.sleep(0.1)
+        time.sleep(CHECK_SAMPLE)
     wall = time.perf_counter() - start
     largest = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss    # KiB
     out = check.stdout.read().strip().splitlines()

@@ -254,13 +254,20 @@ class Placement:
                          self.scale * after.scale)
 
     def segment(self, segment: Segment) -> Segment:
+        (xx, xy), (yx, yy) = self.matrix.tolist()
+        ox, oy = self.offset
+
+        def place(p: tuple[float, float]) -> tuple[float, float]:       # one point, in plain floats
+            return (ox + xx * p[0] + xy * p[1], oy + yx * p[0] + yy * p[1])
+
         if isinstance(segment, Line):
-            start, end = self.point(segment.start), self.point(segment.end)
-            return replace(segment, start=(float(start[0]), float(start[1])), end=(float(end[0]), float(end[1])))
-        centre = self.point(segment.centre)
-        return replace(segment, centre=(float(centre[0]), float(centre[1])), radius=segment.radius * self.scale,
+            return replace(segment, start=place(segment.start), end=place(segment.end))
+        return replace(segment, centre=place(segment.centre), radius=segment.radius * self.scale,
                        radius_change=segment.radius_change * self.scale,
                        start_angle=segment.start_angle + math.radians(self.rotate_deg))
 
     def path(self, path: Path) -> Path:
+        """The path placed; the same path where the placement is none (a long program is not copied)."""
+        if self == Placement():
+            return path
         return Path(tuple(self.segment(s) for s in path.segments), path.events)
