@@ -24,7 +24,7 @@ from orthoglide.drivers.feedback import HEARTBEAT_TIMEOUT_PERIODS
 from orthoglide.model import kinematics as kin
 from orthoglide.model.path import ToolEvent
 from orthoglide.model.differences import ORDERS, UNITS, differences
-from orthoglide.plan.planner import Plan, PlanError, plan_job, schedule_job
+from orthoglide.plan.planner import Plan, PlanError, Schedule, plan_job, schedule_job
 from orthoglide.stream import chunks as ch
 from orthoglide.stream import setpoints as sp
 from orthoglide.stream.ahead import windows_ahead
@@ -53,6 +53,7 @@ class StreamCheck:
     events: tuple                 # the plan's tool events (sample, event)
     strategy: str
     cycle_time: float
+    schedule: Schedule            # what the stream was made from (sized by the path): the producer's too
     unpaused: tuple = ()          # (row, why): pauses the stream cannot stand still on (the job is refused)
 
     @property
@@ -232,7 +233,7 @@ def checked_stream(job: Job, start_pose: np.ndarray | None, *, keep: bool = Fals
             v = builder.validator
             return StreamCheck(scale, planned_duration, last.stop, builder.path_start, first_targets, first_pose,
                                tuple(firsts), tuple(digests), v.use, v.deviation, v.low, v.high, schedule.events,
-                               schedule.strategy, machine.motion.cycle_time, tuple(v.unpaused)), kept
+                               schedule.strategy, machine.motion.cycle_time, schedule, tuple(v.unpaused)), kept
 
 
 def cyclic_frames(machine: Machine) -> tuple:

@@ -19,7 +19,6 @@ from typing import Callable, Iterator
 import numpy as np
 
 from orthoglide.config.job import Job
-from orthoglide.plan.planner import schedule_job
 from orthoglide.run.checks import StreamCheck
 from orthoglide.servo.shared import Ring
 from orthoglide.stream import chunks as ch
@@ -58,8 +57,9 @@ class Producer:
 
     @classmethod
     def of_job(cls, ring: Ring, job: Job, start_pose: np.ndarray, check: StreamCheck, write, stop) -> Producer:
-        """The job's chunks made again as the first pass made them, each checked against its digest."""
-        pieces = ch.chunks(schedule_job(job, time_scale=check.time_scale), start_pose)
+        """The job's chunks made again as the first pass made them, from its schedule, each
+        checked against its digest."""
+        pieces = ch.chunks(check.schedule, start_pose)
         return cls(ring, pieces, check.cycles, job.machine.motion.cycle_time, write, stop, check)
 
     @classmethod
