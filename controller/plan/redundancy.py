@@ -68,9 +68,7 @@ def per_point_optimum(machine: Machine, xy: np.ndarray, objective: Objective = K
     point, cell = np.nonzero(np.isfinite(k) & (k <= padded[:, :-2]) & (k <= padded[:, 2:]))
     _keep_best(point, grid[cell], k[point, cell], best_x, best_k)
     step = grid[1] - grid[0]
-    at = xy[point]
-    x, value = _basin_minima(lambda which, x: admissible_cost(machine, np.tile(at[which], (len(x) // len(which), 1)),
-                                                              x, objective)[0],
+    x, value = _basin_minima(_runs_cost(machine, xy[point], objective),
                              np.maximum(grid[cell] - step, table.soft_min), np.minimum(grid[cell] + step, table.soft_max),
                              iterations)
     _keep_best(point, x, value, best_x, best_k)
@@ -143,13 +141,30 @@ def optimum_near(machine: Machine, xy: np.ndarray, start: np.ndarray, objective:
     """The per-point optimum at points xy, each close to a point whose optimum is `start` (a
     stencil around a path's points): Newton's method from there, the full search wherever
     it does not converge to an interior minimum."""
-    def f(which: np.ndarray, x: np.ndarray) -> np.ndarray:
-        return admissible_cost(machine, np.tile(xy[which], (len(x) // len(which), 1)), x, objective)[0]
+    return _polished(machine, xy, start, objective)
 
-    found, _, ok = _newton(f, start)
+
+def _polished(machine: Machine, at: np.ndarray, guess: np.ndarray, objective: Objective,
+              rivals: np.ndarray | None = None) -> np.ndarray:
+    """The optimum at points `at`: Newton's method from `guess` where it converges to an interior
+    minimum (no worse, at each point, than its `rivals`' table positions (K, N), if given); the
+    full search where it does not."""
+    f = _runs_cost(machine, at, objective)
+    found, cost, ok = _newton(f, guess)
+    if rivals is not None:
+        rival_cost = f(np.arange(len(at)), rivals.ravel()).reshape(rivals.shape)
+        ok &= np.all(cost <= rival_cost * (1 + 1e-12), axis=0)
     if not ok.all():
-        found[~ok] = per_point_optimum(machine, xy[~ok], objective)
+        found[~ok] = per_point_optimum(machine, at[~ok], objective)
     return found
+
+
+def _runs_cost(machine: Machine, at: np.ndarray, objective: Objective):
+    """f(which, x): the cost of table positions x at points at[which], x holding one or more runs
+    of len(which) (what `_newton` and `_basin_minima` evaluate, each run in one call)."""
+    def f(which: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return admissible_cost(machine, np.tile(at[which], (len(x) // len(which), 1)), x, objective)[0]
+    return f
 
 
 def _line(anchors: np.ndarray, best: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -176,19 +191,9 @@ def _refine(machine: Machine, xy: np.ndarray, objective: Objective, anchors: np.
     """best[points] from Newton's method started at `guess`, where it converges to an interior
     minimum no worse, at that point, than either anchor's own optimum (the basin of the global
     optimum at both ends); the full search where it does not."""
-    at = xy[points]
-
-    def f(which: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """The cost of table positions x at at[which], x holding one or more runs of len(which)."""
-        return admissible_cost(machine, np.tile(at[which], (len(x) // len(which), 1)), x, objective)[0]
-
     gap = np.searchsorted(anchors, points) - 1
-    found, cost, ok = _newton(f, guess)
-    left, right = np.split(f(np.arange(len(points)), np.concatenate([best[anchors[gap]], best[anchors[gap + 1]]])), 2)
-    ok &= (cost <= left * (1 + 1e-12)) & (cost <= right * (1 + 1e-12))
-    best[points[ok]] = found[ok]
-    if not ok.all():
-        best[points[~ok]] = per_point_optimum(machine, at[~ok], objective)
+    best[points] = _polished(machine, xy[points], guess, objective,
+                             np.stack([best[anchors[gap]], best[anchors[gap + 1]]]))
 
 
 NEWTON_STEP = 1e-5          # m: the finite-difference step of the Newton refinement
