@@ -35,6 +35,7 @@ import numpy as np
 from orthoglide.config.machine import Machine
 from orthoglide.model.path import Arc, Path
 from orthoglide.model.profile import PathLimits
+from orthoglide.plan.halves import map_in_halves
 from orthoglide.plan.timelaw import SpeedBounds
 
 GRID_STEP = 1e-2        # m: nodes along each segment at most this far apart (the ends always); the
@@ -130,10 +131,11 @@ def speed_bounds(path: Path, rho_at, machine: Machine, limits: PathLimits, segme
     at_breaks = np.full(len(path.segments) + 1, np.inf)
     moving = np.ones(len(path.segments) + 1, bool)
     moving[list(stops)] = False
-    cells = [_block_cells(path, rho_at, machine, limits, segment_caps, s, segment, curvature, moving, at_breaks,
-                          first, min(len(s), first + NODE_BLOCK), step)
-             for first in range(0, len(s), NODE_BLOCK)]
-    cell_end, cell_segment, cap, path_a, path_j = (np.concatenate(column) for column in zip(*cells))
+    blocks = map_in_halves(lambda first: _block_cells(path, rho_at, machine, limits, segment_caps, s, segment,
+                                                      curvature, moving, first, min(len(s), first + NODE_BLOCK), step),
+                           range(0, len(s), NODE_BLOCK))
+    cell_end, cell_segment, cap, path_a, path_j, joint, junction = (np.concatenate(column) for column in zip(*blocks))
+    at_breaks[joint] = junction
     binds = ((cap < segment_caps[cell_segment]) | (path_a < limits.max_acceleration)
              | (path_j < limits.max_jerk))
     caps_of = np.minimum(segment_caps[:-1], segment_caps[1:]) if len(segment_caps) > 1 else np.zeros(0)
@@ -143,10 +145,11 @@ def speed_bounds(path: Path, rho_at, machine: Machine, limits: PathLimits, segme
 
 
 def _block_cells(path: Path, rho_at, machine: Machine, limits: PathLimits, segment_caps: np.ndarray, s: np.ndarray,
-                 segment: np.ndarray, curvature: np.ndarray, moving: np.ndarray, at_breaks: np.ndarray,
+                 segment: np.ndarray, curvature: np.ndarray, moving: np.ndarray,
                  first: int, stop: int, step: float) -> tuple[np.ndarray, ...]:
     """(end, segment, cap, path acceleration, path jerk) of the cells that start at nodes first ..
-    stop - 1 (a cell: two nodes of one segment); the junctions at those nodes into `at_breaks`."""
+    stop - 1 (a cell: two nodes of one segment), then the path's joints at those nodes and their
+    speed bounds."""
     low, high = max(0, first - 2), min(len(s), stop + 1)
     s, segment = s[low:high], segment[low:high]
     d = joint_derivatives(lambda points: rho_at(points, s), path.point(s), path.tangent(s))
@@ -181,16 +184,17 @@ def _block_cells(path: Path, rho_at, machine: Machine, limits: PathLimits, segme
     inner = inner[(inner + low >= first) & (inner + low < stop)]
     joint = segment[inner]                                      # the path's joint there
     inner, joint = inner[moving[joint]], joint[moving[joint]]
+    bound = np.zeros(0)
     if len(inner):
         step_rho = np.nan_to_num(np.abs(d.across[inner] * (kappa[inner] - kappa[inner - 1])), nan=0.0)
         before, after = np.searchsorted(cell_first, inner - 1), np.searchsorted(cell_first, inner)
         sides = np.stack([before - 1, after]).clip(0, len(cap) - 1)   # the cells on either side
         q1, q2, q3 = (np.max(p[sides], axis=0) for p in (p1, p2, p3))
         qa, qj = np.min(path_a[sides], axis=0), np.min(path_j[sides], axis=0)
-        at_breaks[joint] = np.min(largest_speed(3 * q2 * qa[:, None], JUMP * step_rho / machine.motion.cycle_time,
-                                                q3, jerk - q1 * qj[:, None]), axis=1)
+        bound = np.min(largest_speed(3 * q2 * qa[:, None], JUMP * step_rho / machine.motion.cycle_time,
+                                     q3, jerk - q1 * qj[:, None]), axis=1)
     mine = (cell_first + low >= first) & (cell_first + low < stop)
-    return s[1:][same][mine], cell_segment[mine], cap[mine], path_a[mine], path_j[mine]
+    return s[1:][same][mine], cell_segment[mine], cap[mine], path_a[mine], path_j[mine], joint, bound
 
 
 def _level(value: np.ndarray, reference: np.ndarray) -> np.ndarray:
