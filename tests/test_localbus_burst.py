@@ -10,6 +10,7 @@ cyclic reader decodes a packet of mixed frames in order, without python-can mess
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import socket
@@ -286,20 +287,28 @@ def test_read_frames_hands_over_what_recv_left_first_and_drops_a_malformed_packe
     assert bus.malformed == 1
 
 
-def test_the_capture_records_a_received_burst_in_order_as_received(channel):
+@contextlib.contextmanager
+def captured_group(channel):
+    """(ring, a raw peer, a drive group) on a captured local bus, all closed after."""
     ring = Ring(FRAME, 1 << 8)
     bus = CapturedBus(can.Bus(interface="local", channel=channel), ring)
     try:
         peer = raw_peer(bus.bus)
-        group = group_on(bus)
+        try:
+            yield ring, peer, group_on(bus)
+        finally:
+            peer.close()
+    finally:
+        bus.shutdown()
+        ring.close()
+
+
+def test_the_capture_records_a_received_burst_in_order_as_received(channel):
+    with captured_group(channel) as (ring, peer, group):
         peer.send(tpdo(1, 0x1237, 5) + CAN_FRAME.pack(0x80001234, 2, b"\x0a\x0b") + tpdo(3, 0x1237, 6))
         time.sleep(0.05)
         group.receive()
         messages, lost = FrameReader(ring).take()
-        peer.close()
-    finally:
-        bus.shutdown()
-        ring.close()
     assert lost == 0
     assert [(m.arbitration_id, m.is_extended_id, bytes(m.data), m.is_rx) for m in messages] == [
         (frames.TPDO1 + 1, False, frames.encode_tpdo1(0x1237, 5), True), (0x1234, True, b"\x0a\x0b", True),
@@ -308,11 +317,7 @@ def test_the_capture_records_a_received_burst_in_order_as_received(channel):
 
 
 def test_receiving_keeps_nothing_per_cycle(channel):
-    ring = Ring(FRAME, 1 << 8)
-    bus = CapturedBus(can.Bus(interface="local", channel=channel), ring)
-    try:
-        peer = raw_peer(bus.bus)
-        group = group_on(bus)
+    with captured_group(channel) as (_, peer, group):
         packet = tpdo(1, 0x1237, 1) + tpdo(2, 0x1237, 2) + tpdo(3, 0x1237, 3)
         peer.send(packet)
         time.sleep(0.05)
@@ -325,7 +330,3 @@ def test_receiving_keeps_nothing_per_cycle(channel):
             group.receive()
         assert sys.getallocatedblocks() - before < 100       # nothing kept per cycle (20,000 received)
         assert group.feedback.received_cycle.tolist() == [21_000] * 3              # from -1, 21,001 TPDOs each
-        peer.close()
-    finally:
-        bus.shutdown()
-        ring.close()
