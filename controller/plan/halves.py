@@ -12,12 +12,10 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-import signal
-import threading
 import traceback
 from typing import Callable, Sequence, TypeVar
 
-from orthoglide.drivers.lifetime import die_with
+from orthoglide.drivers.lifetime import fork_is_safe, forked_worker
 
 Item, Result = TypeVar("Item"), TypeVar("Result")
 
@@ -27,7 +25,7 @@ def map_in_halves(function: Callable[[Item], Result], items: Sequence[Item], *,
     """[function(item) for item in items], the second half in a forked child (`child`; None: where
     a fork is safe); the first exception in the items' order is raised, as in a loop."""
     if child is None:
-        child = threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
+        child = fork_is_safe()
     if not child or len(items) < 2:
         return [function(item) for item in items]
     half = len(items) // 2
@@ -55,8 +53,7 @@ def map_in_halves(function: Callable[[Item], Result], items: Sequence[Item], *,
 
 
 def _do(function, items, send, parent: int) -> None:
-    die_with(parent, signal.SIGKILL)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the parent's to handle
+    forked_worker(parent)
     try:
         send.send(("done", [function(item) for item in items]))
     except BaseException as exc:                       # noqa: BLE001 - the parent raises it

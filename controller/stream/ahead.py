@@ -15,13 +15,11 @@ from __future__ import annotations
 import multiprocessing
 import os
 import queue
-import signal
-import threading
 import traceback
 from dataclasses import replace
 from typing import Iterator
 
-from orthoglide.drivers.lifetime import die_with
+from orthoglide.drivers.lifetime import fork_is_safe, forked_worker
 from orthoglide.plan.planner import PlanError, Schedule
 from orthoglide.stream.chunks import CHUNK_SECONDS, Window, windows
 
@@ -34,7 +32,7 @@ def windows_ahead(schedule: Schedule, seconds: float = CHUNK_SECONDS, *,
     """`chunks.windows(schedule, seconds)`, planned in a child process (`child`; None: where a
     fork is safe, no other thread running here); `PlanError` at the same window."""
     if child is None:
-        child = threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
+        child = fork_is_safe()
     if not child:
         yield from windows(schedule, seconds)
         return
@@ -68,8 +66,7 @@ def windows_ahead(schedule: Schedule, seconds: float = CHUNK_SECONDS, *,
 def _plan(schedule: Schedule, seconds: float, made, parent: int) -> None:
     """The child: every window in order, without what the parent already has (the whole
     path and its events, sized by the job), then "end"; or why it could not."""
-    die_with(parent, signal.SIGKILL)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)      # Ctrl-C is the parent's to handle
+    forked_worker(parent)
     try:
         for window in windows(schedule, seconds):
             made.put(("window", replace(window, plan=replace(window.plan, notes=(), events=(), blended=None))))
