@@ -50,11 +50,18 @@ class StreamCheck:
     path_deviation: float         # m, as encoded
     low: np.ndarray               # (3,) m: the targets' extremes, decoded
     high: np.ndarray
-    events: tuple                 # the plan's tool events (sample, event)
-    strategy: str
     cycle_time: float
     schedule: Schedule            # what the stream was made from (sized by the path): the producer's too
     unpaused: tuple = ()          # (row, why): pauses the stream cannot stand still on (the job is refused)
+
+    @property
+    def events(self) -> tuple:
+        """The plan's tool events (sample, event)."""
+        return self.schedule.events
+
+    @property
+    def strategy(self) -> str:
+        return self.schedule.strategy
 
     @property
     def path_duration(self) -> float:
@@ -232,8 +239,8 @@ def checked_stream(job: Job, start_pose: np.ndarray | None, *, keep: bool = Fals
         else:
             v = builder.validator
             return StreamCheck(scale, planned_duration, last.stop, builder.path_start, first_targets, first_pose,
-                               tuple(firsts), tuple(digests), v.use, v.deviation, v.low, v.high, schedule.events,
-                               schedule.strategy, machine.motion.cycle_time, schedule, tuple(v.unpaused)), kept
+                               tuple(firsts), tuple(digests), v.use, v.deviation, v.low, v.high,
+                               machine.motion.cycle_time, schedule, tuple(v.unpaused)), kept
 
 
 def cyclic_frames(machine: Machine) -> tuple:
