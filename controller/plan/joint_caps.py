@@ -35,7 +35,7 @@ import numpy as np
 from orthoglide.config.machine import Machine
 from orthoglide.model.path import Arc, Path
 from orthoglide.model.profile import PathLimits
-from orthoglide.plan.halves import map_in_halves
+from orthoglide.plan.forked import map_in_halves
 from orthoglide.plan.timelaw import SpeedBounds
 
 GRID_STEP = 1e-2        # m: nodes along each segment at most this far apart (the ends always); the
