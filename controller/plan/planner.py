@@ -23,6 +23,7 @@ from orthoglide.config.machine import Machine
 from orthoglide.model.path import ToolEvent
 from orthoglide.plan.blend import BlendedPath, blend_path
 from orthoglide.plan import joint_caps
+from orthoglide.plan.forked import map_in_halves
 from orthoglide.plan.timelaw import TimeLaw, build_time_law, segment_caps
 
 CSV_HEADER = ("t", "x", "y", "rho1", "rho2", "rho3", "kappa")
@@ -287,8 +288,9 @@ def _global(schedule: Schedule, notes: list[str]) -> redundancy.BSpline:
             spline = redundancy.global_schedule(knots_machine, schedule.xy, schedule.duration, start, job.objective)
         except ValueError as exc:
             raise PlanError(str(exc)) from None
-        if all(_clear_of_singularities(machine, schedule, spline, first, min(first + WINDOW_SAMPLES, schedule.count))
-               for first in range(0, schedule.count, WINDOW_SAMPLES)):
+        if all(map_in_halves(lambda first: _clear_of_singularities(machine, schedule, spline, first,
+                                                                   min(first + WINDOW_SAMPLES, schedule.count)),
+                             range(0, schedule.count, WINDOW_SAMPLES))):
             if guard > 1:
                 notes.append(f"global: singularity margin widened {guard:g}x at the knots to keep it between them")
             break

@@ -15,6 +15,7 @@ worst and then the mean cost).
 
 from __future__ import annotations
 
+from contextlib import closing
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,12 +23,15 @@ import numpy as np
 from orthoglide.model import kinematics as kin
 from orthoglide.config.job import Objective
 from orthoglide.config.machine import Machine
+from orthoglide.plan.forked import made_ahead
 from orthoglide.plan.objective import KAPPA, closed_cost
 
 GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 WINDOW_KNOTS = 256          # `global`'s receding window: about 23 s of path on the shipped machine
 OVERLAP_KNOTS = 96          # knots of each window that the next one plans again
 COST_BLOCK = 16             # knots whose costs are evaluated together
+COST_DEPTH = 2              # `global`'s windows whose costs a child evaluates ahead of the one being solved
+COST_DTYPE = np.float32     # `global`'s costs and totals: single precision halves the memory its passes go through
 EDGE_BISECTIONS = 30        # a grid cell of 32 mm halved 30 times: 3e-11 m
 
 
@@ -412,13 +416,17 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     schedules that reach that worst value. Start and end are at rest.
 
     The grid has `grid_cells` cells over the table's travel; the knot interval is chosen
-    so that the acceleration limit spans `acceleration_bins` cells per knot.
+    so that the acceleration limit spans `acceleration_bins` cells per knot. The curve's
+    values at a knot lie on a grid six times finer (c_k plus a sixth of the second
+    difference), so the costs are evaluated there, once for all the transitions that share
+    a value, and kept in single precision (kappa to 1e-7 of itself).
 
     A job of more than `window` knots is solved in receding windows of `window` knots:
     each window starts from the state the previous one committed, ends free (the last at
     rest), and commits its first `window - overlap` knots; the worst cost committed so
-    far is the bar below which a later window minimises the sum. Memory is bounded by
-    the window, whatever the job's length.
+    far is the bar below which a later window minimises the sum. Where a window can keep
+    under that bar, its own worst cannot raise the job's, so its first pass is skipped.
+    Memory is bounded by the window, whatever the job's length.
     """
     table = machine.joints[0]
     grid_step = (table.soft_max - table.soft_min) / grid_cells
@@ -429,88 +437,137 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     below = int(np.floor((rho1_start - table.soft_min) / grid_step + 1e-9))
     above = int(np.floor((table.soft_max - rho1_start) / grid_step + 1e-9))
     grid = rho1_start + grid_step * np.arange(-below, above + 1)
-    n, start = len(grid), below
-    d_values = np.arange(-w, w + 1)
-    e_values = np.arange(-a, a + 1)
+    lattice = _Lattice(len(grid), w, a)
+    fine = rho1_start + grid_step * np.arange(-6 * below - a, 6 * above + a + 1) / 6   # (i, e) at 6 i + e + a
 
-    # the gathers of every transition "d_k = d_{k+1} - e" are the same at every knot:
-    # flat indices into the (n, 2w+1) state table, rows of the cost table, and +inf
-    # where the predecessor would leave the grid or the velocity bound
-    width = 2 * w + 1
-    src_rows = np.arange(n)[:, None] - d_values[None, :]          # i_k = i_{k+1} - d_{k+1}
-    rows = np.clip(src_rows, 0, n - 1)
-    gathers = []
-    for e in e_values:
-        src_d = d_values - e
-        ok = (src_rows >= 0) & (src_rows < n) & (np.abs(src_d) <= w)[None, :]
-        flat = rows * width + np.clip(src_d + w, 0, width - 1)[None, :]
-        gathers.append((int(e), flat, np.where(ok, 0.0, np.inf)))
-
-    def knot_costs(first: int, last: int) -> np.ndarray:
-        """Cost at knots first..last of value grid[i] + e*grid_step/6: shape (last - first + 1, n, 2a+1)."""
-        xy = xy_at(dt * np.arange(first, last + 1))
-        values = grid[None, :, None] + e_values[None, None, :] * grid_step / 6
-        cost = np.empty((len(xy), n, 2 * a + 1))
-        for k in range(0, len(xy), COST_BLOCK):       # the kinematics' temporaries a few knots at a time
-            block = xy[k:k + COST_BLOCK]
-            cost[k:k + COST_BLOCK] = admissible_cost(machine, block[:, None, None, :],
-                                                     np.broadcast_to(values, (len(block), n, 2 * a + 1)), objective)[0]
+    def fine_costs(first: int, last: int) -> np.ndarray:
+        """The cost at knots first..last of every value on the fine grid: (last - first + 1, len(fine))."""
+        cost = np.empty((max(0, last - first + 1), len(fine)), dtype=COST_DTYPE)
+        for k in range(first, last + 1, COST_BLOCK):    # the kinematics' temporaries a few knots at a time
+            xy = xy_at(dt * np.arange(k, min(k + COST_BLOCK, last + 1)))
+            cost[k - first:k - first + len(xy)] = admissible_cost(machine, xy[:, None, :], fine[None, :], objective)[0]
         return cost
 
-    def solve(cost, first: int, last: int, state: tuple[int, int], combine, allowed: float):
-        """Forward DP from `state` (i_first, d_first) through knots first..last, at rest at the end
-        if `last` is the job's last knot; the best total and the states (i_k, d_k), k = first..last."""
-        c = np.where(cost <= allowed, cost, np.inf)
-        total = np.full((n, width), np.inf)
+    commit = max(1, window - overlap)
+    spans = [(first, min(knots, first + window)) for first in range(1, knots, commit)]
+    spans = spans[:next(j for j, (_, last) in enumerate(spans) if last == knots) + 1]
+
+    def new_costs():
+        """Each window's costs at the knots the window before did not have (the first's from knot 0)."""
+        done = -1
+        for _, last in spans:
+            yield fine_costs(done + 1, last)
+            done = last
+
+    indices = [below, below]                             # c_{-1}, c_0
+    state, worst = (below, 0), -np.inf                   # c_1 = start, d_1 = 0
+    costs, costs_first = fine_costs(0, -1), 0
+    with closing(made_ahead(new_costs, COST_DEPTH, name="costs", child=None if len(spans) > 1 else False)) as blocks:
+        for (first, last), block in zip(spans, blocks):
+            costs = np.concatenate([costs[first - 1 - costs_first:], block])   # knots first - 1 .. last
+            costs_first = first - 1
+            worst, states = lattice.window(costs, first, state, worst, at_rest=last == knots)
+            if last == knots:
+                indices += [i for i, _ in states] + [states[-1][0]]          # c_first .. c_M, c_{M+1} = c_M
+            else:
+                indices += [i for i, _ in states[:commit]]                   # c_first .. c_{first + commit - 1}
+                state = states[commit]
+    return BSpline(grid[np.array(indices)], dt)
+
+
+class _Lattice:
+    """`global_schedule`'s dynamic programming over the states (i, d) of a window's knots.
+
+    A knot's totals are kept transposed and padded with +inf, T[d + w + a, i + w], so that
+    a transition's predecessors and costs are strided views of the knot's totals and costs
+    (no gathers): one ufunc over (e, d, i) and one reduction over e per knot. No back
+    pointers are stored: the walk back recomputes a knot's few candidates from the totals,
+    which are kept, and takes the first that gives the total (the smallest e, as a loop
+    over e ascending that keeps strict improvements would).
+    """
+
+    def __init__(self, n: int, w: int, a: int):
+        self.n, self.w, self.a = n, w, a
+        self.width, self.moves = 2 * w + 1, 2 * a + 1
+        self.rows, self.columns = 2 * w + 2 * a + 1, n + 2 * w              # a knot's padded totals
+        self.fine = np.arange(self.moves)[:, None] + 6 * np.arange(n)[None, :]   # (e + a, i) on the fine grid
+        self._totals = np.empty((0, self.rows, self.columns), dtype=COST_DTYPE)  # kept from one solve to the next
+
+    def window(self, fine_costs: np.ndarray, first: int, state: tuple[int, int], committed_worst: float,
+               at_rest: bool) -> tuple[float, list[tuple[int, int]]]:
+        """The worst cost so far and the states (i_k, d_k), k = first..last, of a window from
+        `state`, whose costs at knots first - 1 .. last on the fine grid are `fine_costs`."""
+        w, n = self.w, self.n
+        cost = np.full((len(fine_costs), self.moves, self.columns), np.inf, dtype=COST_DTYPE)
+        cost[:, :, w:w + n] = fine_costs[:, self.fine]                   # cost[k, e + a, i + w]
+        if np.isfinite(committed_worst):
+            total, states = self.solve(cost, first, state, np.add, committed_worst, at_rest)
+            if np.isfinite(total):
+                return committed_worst, states
+        worst, _ = self.solve(cost, first, state, np.maximum, np.inf, at_rest)    # above the bar, if any
+        if not np.isfinite(worst):
+            raise ValueError("no table schedule within the table's limits keeps every pose admissible")
+        _, states = self.solve(cost, first, state, np.add, worst, at_rest)
+        return worst, states
+
+    def solve(self, cost: np.ndarray, first: int, state: tuple[int, int], combine, allowed: float,
+              at_rest: bool) -> tuple[float, list[tuple[int, int]]]:
+        """Forward from `state` (i_first, d_first), over the costs no greater than `allowed`,
+        `combine`d (np.maximum: the worst; np.add: the sum), at rest at the end if `at_rest`;
+        the best total and the states (i_k, d_k) from the window's first knot to its last (none
+        where no schedule keeps under `allowed`)."""
+        n, w, a, width, moves, rows, columns = self.n, self.w, self.a, self.width, self.moves, self.rows, self.columns
+        c = np.where(cost <= allowed, cost, np.inf)      # c[j]: knot first - 1 + j
+        if len(self._totals) < len(c) - 1:               # every solve writes the insides of its knots' totals but the first's
+            self._totals = np.full((len(c) - 1, rows, columns), np.inf, dtype=COST_DTYPE)
+        totals = self._totals[:len(c) - 1]               # knots first .. last
+        totals[0] = np.inf
         i0, d0 = state
-        total[i0, d0 + w] = c[0, i0, a] if first == 1 else (0.0 if combine is np.add else -np.inf)
-        back = []
-        candidate = np.empty((n, width))
-        for k in range(first, last):                    # choose c_{k+1}: cost at knot k
-            flat_total = total.ravel()
-            new = np.full((n, width), np.inf)
-            arg = np.zeros((n, width), dtype=np.int16)
-            for e, flat, penalty in gathers:            # d_{k+1} = d_k + e
-                combine(np.take(flat_total, flat), np.take(c[k - first + 1, :, e + a], rows), out=candidate)
-                candidate += penalty
-                better = candidate < new
-                np.copyto(new, candidate, where=better)
-                np.putmask(arg, better, e)
-            total = new
-            back.append(arg)
-        if last == knots:          # the last transitions must come to rest: d_M = d_{M+1} = 0, cost at knot M with e = 0
-            final = combine(total[:, w], c[-1, :, a])
+        totals[0, d0 + w + a, i0 + w] = c[0, a, i0 + w] if first == 1 else (0.0 if combine is np.add else -np.inf)
+        item = c.itemsize
+        # the transition to (i, d) from (i - d, d - e): T[d - e + w + a, i - d + w] and cost[e + a, i - d + w]
+        before = np.lib.stride_tricks.as_strided(
+            totals.reshape(-1)[2 * a * columns + 2 * w:], (len(totals), moves, width, n),
+            (rows * columns * item, -columns * item, (columns - 1) * item, item))
+        costs = np.lib.stride_tricks.as_strided(c.reshape(-1)[2 * w:], (len(c), moves, width, n),
+                                                (moves * columns * item, columns * item, -item, item))
+        # the positions i whose cost at a knot is finite for some e: below and above them, no
+        # transition leaves, so only the targets within w of a band of finite sources are worked out
+        finite = np.isfinite(c[:, :, w:w + n]).any(axis=1)
+        finite_low = np.argmax(finite, axis=1).tolist()
+        finite_high = (n - np.argmax(finite[:, ::-1], axis=1)).tolist()
+        candidates = np.empty(moves * width * n, dtype=COST_DTYPE)
+        least = np.empty(width * n, dtype=COST_DTYPE)    # a reduction into a contiguous array is 3x faster
+        low, high = i0, i0 + 1                           # the finite totals of knot k lie within low .. high - 1
+        for k in range(len(totals) - 1):                 # choose c_{k+1}: the cost at knot k
+            low, high = max(low, finite_low[k + 1]), min(high, finite_high[k + 1])      # the sources
+            inside = totals[k + 1, a:a + width, w:w + n]
+            inside.fill(np.inf)
+            if low >= high:                              # nothing finite goes on from here
+                low = high = 0
+                continue
+            low, high = max(low - w, 0), min(high + w, n)                               # the targets
+            band = high - low
+            into = candidates[:moves * width * band].reshape(moves, width, band)
+            combine(before[k, :, :, low:high], costs[k + 1, :, :, low:high], out=into)
+            inside[:, low:high] = np.minimum.reduce(into, axis=0, out=least[:width * band].reshape(width, band))
+        if at_rest:                # the last transitions come to rest: d_M = d_{M+1} = 0, the cost at knot M with e = 0
+            final = combine(totals[-1, w + a, w:w + n], c[-1, a, w:w + n])
             i, d = int(np.argmin(final)), 0
             best = final[i]
         else:                      # a free end: the next window goes on from it
-            i, d = np.unravel_index(int(np.argmin(total)), total.shape)
+            free = totals[-1, a:a + width, w:w + n].T                    # (i, d + w)
+            i, d = np.unravel_index(int(np.argmin(free)), free.shape)
             i, d = int(i), int(d) - w
-            best = total[i, d + w]
+            best = free[i, d + w]
+        if not np.isfinite(best):
+            return float(best), []
+        e = np.arange(-a, a + 1)
         states = [(i, d)]
-        for arg in reversed(back):                      # walk back from (i_k, d_k)
-            e = int(arg[i, d + w])
-            i, d = i - d, d - e
+        for k in range(len(totals) - 1, 0, -1):          # walk back from (i_k, d_k)
+            r = i - d
+            candidate = combine(totals[k - 1, d - e + w + a, r + w], c[k, :, r + w])
+            step = int(e[np.argmax(candidate == totals[k, d + w + a, i + w])])
+            i, d = r, d - step
             states.append((i, d))
-        return best, states[::-1]
-
-    def window_states(first: int, last: int, state: tuple[int, int], committed_worst: float):
-        cost = knot_costs(first - 1, last)              # knot first - 1 .. last: row 0 is knot first - 1
-        worst, _ = solve(cost, first, last, state, np.maximum, np.inf)
-        if not np.isfinite(worst):
-            raise ValueError("no table schedule within the table's limits keeps every pose admissible")
-        worst = max(worst, committed_worst)
-        _, states = solve(cost, first, last, state, np.add, worst * (1 + 1e-12))
-        return worst, states
-
-    indices = [start, start]                             # c_{-1}, c_0
-    state, first, worst = (start, 0), 1, -np.inf         # c_1 = start, d_1 = 0
-    commit = max(1, window - overlap)
-    while True:
-        last = knots if knots - first <= window else first + window
-        worst, states = window_states(first, last, state, worst)
-        if last == knots:
-            indices += [i for i, _ in states] + [states[-1][0]]          # c_first .. c_M, c_{M+1} = c_M
-            break
-        indices += [i for i, _ in states[:commit]]                       # c_first .. c_{first + commit - 1}
-        first, state = first + commit, states[commit]
-    return BSpline(grid[np.array(indices)], dt)
+        return float(best), states[::-1]
