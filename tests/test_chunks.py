@@ -14,7 +14,6 @@ from orthoglide.run.checks import checked_stream, slowed_stream
 from orthoglide.stream import chunks as ch
 from orthoglide.stream import setpoints as sp
 from orthoglide.stream.ahead import windows_ahead
-from orthoglide.stream.rate import reserved
 from orthoglide.stream.validate import StreamValidator, validate
 
 from conftest import PAPER_JOB_TEXT, machine_text
@@ -23,7 +22,7 @@ from conftest import PAPER_JOB_TEXT, machine_text
 @pytest.mark.parametrize("strategy", ["optimal", "global", "least_norm", "fixed"])
 def test_the_chunks_are_the_whole_jobs_stream_bit_for_bit(job, strategy):
     machine = job.machine
-    whole = sp.generate(plan_job(job, strategy), reserved(machine), machine.home)     # as the chunks are made
+    whole = sp.generate(plan_job(job, strategy), machine.reserved(), machine.home)     # as the chunks are made
     report = validate(whole, machine)
     pieces = list(ch.chunks(schedule_job(job, strategy), machine.home, seconds=0.7))
     assert len(pieces) > 10

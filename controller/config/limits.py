@@ -30,6 +30,10 @@ MAX_STREAM_CYCLES = 30_000_000
 #: 1 Mbit/s, so nothing shorter could carry three drives (the bus load check says more)
 MIN_CYCLE_TIME = 250e-6
 
+#: the most times slower than its own feeds a job may be made to run, by the joints' bounds in
+#: its time law or by the setpoint stage's whole-job slow-down, before it is refused
+MAX_SLOW_DOWN = 8.0
+
 #: the largest magnitude of any number in a file: far beyond any machine, and small
 #: enough that sums and products of such numbers stay finite
 MAX_MAGNITUDE = 1e12

@@ -11,7 +11,7 @@ import functools
 import math
 import os
 import stat
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import can
@@ -193,6 +193,13 @@ class Machine:
     def limits(self) -> np.ndarray:
         """(3, 3): max velocity, acceleration and jerk (rows) of each joint (columns)."""
         return np.array([self.max_velocity, self.max_acceleration, self.max_jerk])
+
+    def reserved(self) -> Machine:
+        """The machine whose acceleration and jerk limits the stream is generated at: the rest,
+        `motion.rate_reserve` of them, is the hold and override ramps' (`orthoglide.stream.rate`)."""
+        keep = 1.0 - self.motion.rate_reserve
+        return replace(self, joints=tuple(replace(j, max_acceleration=j.max_acceleration * keep,
+                                                  max_jerk=j.max_jerk * keep) for j in self.joints))
 
     @property
     def quick_stop_time(self) -> float:

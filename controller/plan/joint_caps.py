@@ -45,8 +45,6 @@ MARGIN = 0.9            # of each limit the bounds aim at: room for the setpoint
 SHARE = 0.5             # of a joint's acceleration and jerk the path's own s'' and s''' may take at most
 JUMP = 0.75             # largest third backward difference of a unit step of acceleration, times the cycle
 LEVEL = 1.25            # cells whose bounds lie within this factor of each other make one piece
-MAX_SLOW_DOWN = 8.0     # a path the bounds make longer than this many times is refused, as the setpoint
-                        # stage refuses a whole-job slow-down past its MAX_TIME_SCALE
 FASTEST = 1e3           # m/s: above any feed; a bound this high is no bound
 
 
@@ -106,10 +104,9 @@ def largest_speed(c1: np.ndarray, c2: np.ndarray, c3: np.ndarray, budget: np.nda
 
 
 def joint_limits(machine: Machine) -> np.ndarray:
-    """(3, 3) order x joint: what the bounds aim at, the velocity and the stream's acceleration and
-    jerk (those left after the rate reserve, `orthoglide.stream.rate.reserved`), times `MARGIN`."""
-    keep = np.array([1.0, 1.0 - machine.motion.rate_reserve, 1.0 - machine.motion.rate_reserve])
-    return machine.limits * keep[:, None] * MARGIN
+    """(3, 3) order x joint: what the bounds aim at, the stream's own limits (`Machine.reserved`)
+    times `MARGIN`."""
+    return machine.reserved().limits * MARGIN
 
 
 NODE_BLOCK = 4096       # nodes whose stencils are evaluated together: memory bounded by the block, not the path

@@ -19,6 +19,7 @@ from orthoglide.model import kinematics as kin
 from orthoglide.model.differences import ORDERS, UNITS, differences
 from orthoglide.plan import redundancy
 from orthoglide.config.job import Job
+from orthoglide.config.limits import MAX_SLOW_DOWN
 from orthoglide.config.machine import Machine
 from orthoglide.model.path import ToolEvent
 from orthoglide.plan.blend import BlendedPath, blend_path
@@ -195,16 +196,16 @@ def _rho_at(job: Job, strategy: str, start: float):
 
 def _bounded_law(job: Job, blended: BlendedPath, unbounded: TimeLaw, rho_at) -> TimeLaw | None:
     """The time law within the joints' bounds along the path (`joint_caps`); None where they need
-    nothing. Refused past `joint_caps.MAX_SLOW_DOWN` times the `unbounded` law's duration."""
+    nothing. Refused past `limits.MAX_SLOW_DOWN` times the `unbounded` law's duration."""
     path, limits = blended.path, job.path_limits
     caps = segment_caps(path, np.array([seg.feed for seg in path.segments]), limits)
     bounds = joint_caps.speed_bounds(path, rho_at, job.machine, limits, caps, blended.stops)
     if bounds is None:
         return None
     bounded = build_time_law(path, limits, stops=blended.stops, holds=blended.holds, bounds=bounds)
-    if bounded.duration > joint_caps.MAX_SLOW_DOWN * unbounded.duration:
+    if bounded.duration > MAX_SLOW_DOWN * unbounded.duration:
         raise PlanError(f"the joints' limits need the path to take {bounded.duration:.6g} s, more than "
-                        f"{joint_caps.MAX_SLOW_DOWN:g} times its {unbounded.duration:.6g} s at the tool's limits; "
+                        f"{MAX_SLOW_DOWN:g} times its {unbounded.duration:.6g} s at the tool's limits; "
                         "lower the feed or move the path where the joints can follow it")
     return bounded
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from orthoglide.config.job import Job
-from orthoglide.config.limits import MAX_CYCLES, MAX_STREAM_CYCLES
+from orthoglide.config.limits import MAX_CYCLES, MAX_SLOW_DOWN, MAX_STREAM_CYCLES
 from orthoglide.config.machine import Machine
 from orthoglide.drivers.busload import BusLoadError, check_load, csp_frames, load
 from orthoglide.drivers.drive import csp_configuration
@@ -28,7 +28,7 @@ from orthoglide.plan.planner import Plan, PlanError, Schedule, plan_job, schedul
 from orthoglide.stream import chunks as ch
 from orthoglide.stream import setpoints as sp
 from orthoglide.stream.ahead import windows_ahead
-from orthoglide.stream.rate import RateLimits, ramp_duration, rate_limits, reserved
+from orthoglide.stream.rate import RateLimits, ramp_duration, rate_limits
 from orthoglide.stream.validate import StreamReport
 
 log = logging.getLogger(__name__)
@@ -96,8 +96,8 @@ def slower(scale: float, needed: float, planned_duration: float, machine: Machin
     """The next time scale to try when the plan's rates need `needed` times slower; refuses past the
     bounds, a stream of more than `most` cycles (named) among them."""
     scale *= needed * 1.02
-    if scale > sp.MAX_TIME_SCALE:
-        raise sp.SetpointError(f"the job needs to run more than {sp.MAX_TIME_SCALE:g} times slower than "
+    if scale > MAX_SLOW_DOWN:
+        raise sp.SetpointError(f"the job needs to run more than {MAX_SLOW_DOWN:g} times slower than "
                                f"planned to fit the joints' limits; lower the feed or the path's duration")
     name, cycles = most
     if planned_duration * scale / machine.motion.cycle_time > cycles:
@@ -111,11 +111,11 @@ def slowed_stream(job: Job, start_pose: np.ndarray | None, plan: Plan) -> sp.Set
     """The whole setpoint stream of the job, planned again slower (every axis together) until it keeps time.
 
     The setpoint stage never re-plans; this is where the job's owner does, up to
-    `MAX_TIME_SCALE` times slower than the job's own feeds, beyond which it is refused.
-    `checked_stream` does the same in chunks. The stream is generated within `rate.reserved`
+    `limits.MAX_SLOW_DOWN` times slower than the job's own feeds, beyond which it is refused.
+    `checked_stream` does the same in chunks. The stream is generated within `Machine.reserved`
     limits: the rest is the rate ramps'.
     """
-    machine = reserved(job.machine)
+    machine = job.machine.reserved()
     planned_duration = float(plan.t[-1])
     scale, needed = 1.0, sp.needed_time_scale(plan, machine)
     while True:
@@ -188,7 +188,7 @@ def checked_stream(job: Job, start_pose: np.ndarray | None, *, keep: bool = Fals
     whatever the job's length. Raises `PlanError` or `SetpointError` as the whole job would.
     """
     machine = job.machine
-    generated = reserved(machine).limits                # the stream's limits: the rest is the rate ramps'
+    generated = machine.reserved().limits                # the stream's limits: the rest is the rate ramps'
     scale, planned_duration = 1.0, None
     while True:
         schedule = schedule_job(job, time_scale=scale)

@@ -42,7 +42,6 @@ from orthoglide.servo.runlog import CAPTURE_FRAMES, FRAME, CapturedBus, RunLog
 from orthoglide.servo.shared import Ring
 from orthoglide.servo.state import CycleRecords
 from orthoglide.stream import setpoints as sp
-from orthoglide.stream.rate import reserved
 from orthoglide.stream.validate import decode, validate
 
 log = logging.getLogger(__name__)
@@ -69,7 +68,7 @@ def move_stream(machine: Machine, start: np.ndarray, target: np.ndarray) -> tupl
             raise RunRefused(f"{joint.name} to {value:.6f} m is outside its soft limits "
                              f"{joint.soft_min:.6g}..{joint.soft_max:.6g} m")
     try:
-        p, v, a = sp.approach(reserved(machine), start, target)     # within the rate's reserve: a hold may ramp
+        p, v, a = sp.approach(machine.reserved(), start, target)     # within the rate's reserve: a hold may ramp
     except sp.SetpointError as exc:
         raise RunRefused(str(exc)) from None
     assembly = kin.joint_assembly_mode(geometry, start)

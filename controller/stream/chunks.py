@@ -24,7 +24,6 @@ import numpy as np
 from orthoglide.model.differences import peaks
 from orthoglide.plan import redundancy
 from orthoglide.plan.planner import Plan, Schedule, plan_rows
-from orthoglide.stream.rate import reserved
 from orthoglide.stream.setpoints import Setpoints, Tracker, approach
 from orthoglide.stream.validate import StreamValidator, pause_rows
 
@@ -106,7 +105,7 @@ class StreamBuilder:
 
     def __init__(self, schedule: Schedule, start_pose: np.ndarray | None):
         self.machine = schedule.job.machine
-        self.generator = reserved(self.machine)      # made within these limits, validated within the machine's
+        self.generator = self.machine.reserved()      # made within these limits, validated within the machine's
         self.start_pose = None if start_pose is None else np.asarray(start_pose, dtype=float)
         self.tracker = Tracker(self.generator, schedule.count)
         self.events, self.count = schedule.events, schedule.count

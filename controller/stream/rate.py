@@ -35,7 +35,6 @@ tests (`held_stream`).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -51,14 +50,6 @@ from orthoglide.stream.validate import check_limits, count_quantum, decode, path
 #: constant-jerk phase of the stream changes between them. Measured on the paper job at
 #: constant rates 0.2 .. 1.2 (held streams, unrounded): at most 0.02 r J; kept at 2.5 times that.
 INTERPOLATION_JERK = 0.05
-
-
-def reserved(machine: Machine) -> Machine:
-    """The machine whose acceleration and jerk limits the stream is generated at: the reserve is the ramps'."""
-    keep = 1.0 - machine.motion.rate_reserve
-    joints = tuple(dataclasses.replace(j, max_acceleration=j.max_acceleration * keep, max_jerk=j.max_jerk * keep)
-                   for j in machine.joints)
-    return dataclasses.replace(machine, joints=joints)
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,6 @@ from orthoglide.plan.planner import Plan
 
 log = logging.getLogger(__name__)
 
-MAX_TIME_SCALE = 8.0          # the slowest re-timing tried before a job is refused
 
 
 class SetpointError(Exception):
