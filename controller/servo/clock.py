@@ -53,6 +53,7 @@ log = logging.getLogger(__name__)
 
 NS_PER_S = 1_000_000_000
 PERCENTILES = (50.0, 90.0, 99.0, 99.9)
+BUSY_TAIL_S = 200e-6          # the default busy tail (see the module's docstring)
 
 # mlockall(2) flags for Linux on x86, arm and riscv (alpha, powerpc and sparc differ).
 MCL_CURRENT = 1
@@ -97,7 +98,7 @@ class CycleClock:
     ``time.monotonic_ns`` (CLOCK_MONOTONIC) and ``time.sleep``.
     """
 
-    def __init__(self, period_s: float, capacity: int, busy_tail_s: float = 200e-6,
+    def __init__(self, period_s: float, capacity: int, busy_tail_s: float = BUSY_TAIL_S,
                  late_threshold_s: float | None = None, *,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
                  sleep: Callable[[float], None] = time.sleep):

@@ -38,7 +38,7 @@ import can
 import numpy as np
 
 from orthoglide.drivers import cia402
-from orthoglide.servo.clock import CycleClock, CycleStats
+from orthoglide.servo.clock import BUSY_TAIL_S, CycleClock, CycleStats
 from orthoglide.servo.feed import SetpointFeed
 from orthoglide.servo.operate import PAUSE, STATUS, Code, Operator, State
 from orthoglide.servo.shared import Slot
@@ -134,14 +134,15 @@ class ServoLoop:
                  stop_from: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
                  operator: Operator, status: Slot | None = None, counts_per_row: np.ndarray | None = None,
                  quick_stop_time: float = 0.0, pauses: np.ndarray | None = None,
-                 outputs: Sequence[tuple[int, tuple[can.Message, ...]]] = ()):
+                 outputs: Sequence[tuple[int, tuple[can.Message, ...]]] = (), busy_tail_s: float = BUSY_TAIL_S):
         """stop_from(targets, velocity, acceleration): the joint-space stop's targets (counts) from a
         state; counts_per_row: (axes,) counts per row of the stream per m/s (cycle x counts/m x sign),
         what the interpolation between rows needs; quick_stop_time: s, the drives' longest quick stop
         ramp (`Machine.quick_stop_time`), for which an E-stop's controlword is sent before the end;
         pauses: the program's pauses (`operate.PAUSE`, in order of their rows), where path time
         stops until the operator resumes; outputs: (row, writes) of the tool events that switch an
-        output, in order, each sent in the cycle whose target reaches its row (the tool at rest)."""
+        output, in order, each sent in the cycle whose target reaches its row (the tool at rest);
+        busy_tail_s: the cycle clock's busy tail (`CycleClock`)."""
         self.drives, self.feed, self.cycle_time, self.checks = drives, feed, cycle_time, checks
         self.records, self.stop, self.stop_from = records, stop, stop_from
         self.operator, self.status = operator, status
@@ -156,6 +157,7 @@ class ServoLoop:
         self.paused_at = np.full(len(pauses), -1, np.int64)
         self.output_rows = np.append(np.array([row for row, _ in outputs], float), math.inf)   # with a sentinel
         self.output_writes = [writes for _, writes in outputs]
+        self.busy_tail_s = busy_tail_s
         self._clock: CycleClock | None = None
 
     def run(self) -> LoopResult:
@@ -201,7 +203,7 @@ class ServoLoop:
         feed = self.feed
         total = feed.total
         stopping = None          # the controlled stop's targets, once asked for
-        clock = self._clock = CycleClock(self.cycle_time, capacity=capacity)
+        clock = self._clock = CycleClock(self.cycle_time, capacity=capacity, busy_tail_s=self.busy_tail_s)
         history = 1 << max(8, (4 * checks.feedback_timeout).bit_length())   # releases kept for the following error
         # what went out, by axis and release: release r's targets in column (r + 1) % history, so
         # that the target the r-th TPDO followed (release r - 1's) is at axis * history + r % history
