@@ -330,3 +330,35 @@ def test_receiving_keeps_nothing_per_cycle(channel):
             group.receive()
         assert sys.getallocatedblocks() - before < 100       # nothing kept per cycle (20,000 received)
         assert group.feedback.received_cycle.tolist() == [21_000] * 3              # from -1, 21,001 TPDOs each
+
+
+def test_the_capture_records_packets_across_the_rings_end_in_order_and_each_once(channel):
+    ring = Ring(FRAME, 5)                                   # packets of 4 and 3 frames wrap it in most cycles
+    bus = CapturedBus(can.Bus(interface="local", channel=channel), ring)
+    try:
+        peer = raw_peer(bus.bus)
+        group = group_on(bus)
+        reader = FrameReader(ring)
+        got = []
+        for n in range(6):
+            group.send_targets(np.array([n, -n, 2 * n], np.int32))
+            assert len(peer.recv(1 << 16)) == 4 * 16
+            peer.send(tpdo(1, 0x1237, n) + tpdo(2, 0x1237, -n) + tpdo(3, 0x1237, 2 * n))
+            messages, lost = reader.take()
+            time.sleep(0.02)
+            group.receive()
+            more, lost_after = reader.take()
+            assert (lost, lost_after) == (0, 0)
+            got += messages + more
+        peer.close()
+    finally:
+        bus.shutdown()
+        ring.close()
+    expected = []
+    for n in range(6):
+        expected += [(cob, data, False) for cob, _, data in cycle_frames([n, -n, 2 * n])]
+        expected += [(frames.TPDO1 + node, frames.encode_tpdo1(0x1237, p).ljust(8, b"\0"), True)
+                     for node, p in zip(NODES, (n, -n, 2 * n))]
+    assert [(m.arbitration_id, bytes(m.data).ljust(8, b"\0"), m.is_rx) for m in got] == expected
+    stamps = [m.timestamp for m in got]
+    assert stamps == sorted(stamps) and len(set(stamps)) == 12          # one stamp per packet, in order

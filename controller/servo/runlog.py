@@ -104,10 +104,12 @@ class CapturedBus(can.BusABC):
             self.send_burst = self._send_burst
         if hasattr(bus, "send_frames"):
             self.send_frames, self.read_frames = self._send_frames, self._read_frames
-        self._packet = np.zeros(localbus.MAX_BURST * 4, FRAME)      # a packet's records, before the ring
-        self._packet_frames = self._packet.view(np.uint8).reshape(len(self._packet), FRAME.itemsize)[
+        # the ring's records by field, filled in place: a packet's frames with one copy of their bytes
+        records = frames.records
+        self._ring_frames = records.view(np.uint8).reshape(frames.capacity, FRAME.itemsize)[
             :, _CAN_FRAME_AT:_CAN_FRAME_AT + localbus.FRAME_BYTES]
-        self._packet_time, self._packet_received = self._packet["time"], self._packet["received"]
+        self._ring_time, self._ring_received = records["time"], records["received"]
+        self._received_into = self._received_frames = None    # the buffer `read_frames` fills, and as (n, 16) bytes
         super().__init__(channel=bus.channel_info)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -134,19 +136,30 @@ class CapturedBus(can.BusABC):
         with self._lock:
             count = self.bus.read_frames(out)
             if count:
-                stamp = time.time()
-                for first in range(0, count, len(self._packet)):
-                    frames = np.frombuffer(out, np.uint8, (min(count, first + len(self._packet)) - first)
-                                           * localbus.FRAME_BYTES, first * localbus.FRAME_BYTES)
-                    self._put_frames(frames.reshape(-1, localbus.FRAME_BYTES), stamp, 1)
+                if out is not self._received_into:                # the caller's buffer, viewed once
+                    self._received_into = out
+                    self._received_frames = np.frombuffer(out, np.uint8).reshape(-1, localbus.FRAME_BYTES)
+                self._put_frames(self._received_frames[:count], time.time(), 1)
             return count
 
     def _put_frames(self, packet: np.ndarray, stamp: float, received: int) -> None:
+        """The packet's frames into the ring's next slots, in place: their bytes, stamp and direction."""
+        ring, capacity = self._frames, self._frames.capacity
         count = len(packet)
-        self._packet_frames[:count] = packet
-        self._packet_time[:count] = stamp
-        self._packet_received[:count] = received
-        self._frames.write(self._packet[:count])
+        for first in range(0, count, capacity):            # a packet longer than the ring: its last frames count
+            part = packet[first:first + capacity]
+            head = ring.reserve(len(part))
+            start = head % capacity
+            end = min(start + len(part), capacity)
+            self._fill(start, end, part[:end - start], stamp, received)
+            self._fill(0, len(part) - (end - start), part[end - start:], stamp, received)
+            ring.publish(head + len(part))
+
+    def _fill(self, start: int, end: int, frames: np.ndarray, stamp: float, received: int) -> None:
+        if end > start:
+            self._ring_frames[start:end] = frames
+            self._ring_time[start:end] = stamp
+            self._ring_received[start:end] = received
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         msg = self.bus.recv(timeout)

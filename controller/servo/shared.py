@@ -30,8 +30,18 @@ from multiprocessing import shared_memory
 import numpy as np
 
 _COUNTERS = np.dtype([("head", "<u8"), ("reserved", "<u8"), ("tail", "<u8")])
+HEAD, RESERVED, TAIL = 0, 1, 2
 _SEQUENCE = np.dtype("<u8")
 _SPINS = 10                   # tries of a slot's copy before each further one yields the processor
+
+
+def words(buffer, count: int, offset: int = 0) -> memoryview:
+    """`count` 8-byte counters at the start of `buffer` (little-endian, as on every host this
+    runs on) as a memoryview of Python ints: a read or a store is one aligned 8-byte access
+    and costs no numpy call. Made through a numpy view, which holds no export of the block,
+    so that the block can be closed while it exists (it must not be used after)."""
+    return memoryview(np.ndarray((count,), "<u8", buffer, offset)).cast("B").cast("Q")
+
 
 
 class _Block:
@@ -62,10 +72,10 @@ class Ring(_Block):
             raise ValueError(f"a ring needs a capacity of at least 1 record, got {capacity}")
         super().__init__(_COUNTERS.itemsize + self.capacity * self.dtype.itemsize, name, create)
         buffer = self.memory.buf
-        self._counters = np.ndarray((), _COUNTERS, buffer, 0)
+        self._counters = words(buffer, 3)
         self.records = np.ndarray((self.capacity,), self.dtype, buffer, _COUNTERS.itemsize)
         if create:
-            self._counters[()] = (0, 0, 0)
+            self._counters[HEAD] = self._counters[RESERVED] = self._counters[TAIL] = 0
 
     @classmethod
     def attach(cls, name: str, dtype: np.dtype, capacity: int) -> "Ring":
@@ -74,12 +84,12 @@ class Ring(_Block):
     @property
     def head(self) -> int:
         """Records written so far."""
-        return int(self._counters["head"])
+        return self._counters[HEAD]
 
     @property
     def tail(self) -> int:
         """Records the consumer has taken (0 for a ring nobody consumes)."""
-        return int(self._counters["tail"])
+        return self._counters[TAIL]
 
     # -- the writer --------------------------------------------------------------------
     def room(self) -> int:
@@ -95,21 +105,30 @@ class Ring(_Block):
         count = len(records)
         if count > self.capacity:
             raise ValueError(f"{count} records do not fit a ring of {self.capacity}")
-        head = self.head
-        self._counters["reserved"] = head + count
+        head = self.reserve(count)
         start = head % self.capacity
         first = min(count, self.capacity - start)
         self.records[start:start + first] = records[:first]
         self.records[:count - first] = records[first:]
-        self._counters["head"] = head + count
+        self._counters[HEAD] = head + count
 
     def pack_one(self, packer: struct.Struct, *values) -> None:
         """One record packed by `packer` (the dtype's layout, byte for byte) into the head's
         slot, then published: a record per call with no numpy call on the record's fields."""
-        head = self.head
-        self._counters["reserved"] = head + 1
+        head = self.reserve(1)
         packer.pack_into(self.memory.buf, _COUNTERS.itemsize + (head % self.capacity) * self.dtype.itemsize, *values)
-        self._counters["head"] = head + 1
+        self._counters[HEAD] = head + 1
+
+    def reserve(self, count: int) -> int:
+        """The writer is about to fill the `count` slots from the head (records head .. head + count - 1,
+        at their index modulo `capacity`): readers will not return them until `publish`. The head."""
+        head = self._counters[HEAD]
+        self._counters[RESERVED] = head + count
+        return head
+
+    def publish(self, head: int) -> None:
+        """The records below `head` are written (after `reserve`, filled in place in `records`)."""
+        self._counters[HEAD] = head
 
     # -- readers -------------------------------------------------------------------------
     def read(self, position: int, out: np.ndarray) -> tuple[int, int]:
@@ -120,7 +139,7 @@ class Ring(_Block):
         returned as read. The reader's next position is position + lost + copied.
         """
         head = self.head
-        lost = max(0, int(self._counters["reserved"]) - self.capacity - position)
+        lost = max(0, self._counters[RESERVED] - self.capacity - position)
         position += lost
         count = min(len(out), head - position)
         if count <= 0:
@@ -129,7 +148,7 @@ class Ring(_Block):
         first = min(count, self.capacity - start)
         out[:first] = self.records[start:start + first]
         out[first:count] = self.records[:count - first]
-        lapped = int(self._counters["reserved"]) - self.capacity - position   # slots rewritten meanwhile
+        lapped = self._counters[RESERVED] - self.capacity - position   # slots rewritten meanwhile
         if lapped > 0:
             return 0, lost + min(lapped, count)
         return count, lost
@@ -137,7 +156,7 @@ class Ring(_Block):
     # -- the consumer ----------------------------------------------------------------------
     def consume(self, count: int) -> None:
         """The consumer has taken `count` more records: the writer may reuse their slots."""
-        self._counters["tail"] = self.tail + count
+        self._counters[TAIL] += count
 
 
 class Slot(_Block):
@@ -147,10 +166,10 @@ class Slot(_Block):
         self.dtype = np.dtype(dtype)
         super().__init__(_SEQUENCE.itemsize + self.dtype.itemsize, name, create)
         buffer = self.memory.buf
-        self._sequence = np.ndarray((), _SEQUENCE, buffer, 0)
+        self._sequence = words(buffer, 1)
         self.record = np.ndarray((), self.dtype, buffer, _SEQUENCE.itemsize)
         if create:
-            self._sequence[()] = 0
+            self._sequence[0] = 0
             self.record[()] = np.zeros((), self.dtype)
 
     @classmethod
@@ -160,15 +179,15 @@ class Slot(_Block):
     @property
     def sequence(self) -> int:
         """Even: that many writes done, the record whole; odd: a write under way."""
-        return int(self._sequence[()])
+        return self._sequence[0]
 
     def begin(self) -> np.ndarray:
         """Start a write: the record to fill in place, then `end()`."""
-        self._sequence[()] = self.sequence + 1
+        self._sequence[0] += 1
         return self.record
 
     def end(self) -> None:
-        self._sequence[()] = self.sequence + 1
+        self._sequence[0] += 1
 
     def write(self, record) -> None:
         self.begin()[()] = record

@@ -11,6 +11,8 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
+from orthoglide.servo.shared import words
+
 COLUMNS = ("grid_cycle", "lateness_us", "sent1", "sent2", "sent3", "status1", "status2", "status3",
            "actual1", "actual2", "actual3", "following_error1", "following_error2", "following_error3",
            "tau", "rate", "state")
@@ -34,10 +36,10 @@ class CycleRecords:
         size = 16 + 8 * capacity * len(COLUMNS)
         self.memory = shared_memory.SharedMemory(name=name, create=create, size=size if create else 0)
         self._owner = create
-        self._counters = np.ndarray((2,), np.uint64, self.memory.buf, 0)
+        self._counters = words(self.memory.buf, 2)
         self.rows = np.ndarray((capacity, len(COLUMNS)), np.float64, self.memory.buf, 16)
         if create:
-            self._counters[:] = 0
+            self._counters[0] = self._counters[1] = 0
 
     @property
     def name(self) -> str:
@@ -49,7 +51,7 @@ class CycleRecords:
 
     @property
     def done(self) -> int:
-        return int(self._counters[0])
+        return self._counters[0]
 
     @done.setter
     def done(self, value: int) -> None:
@@ -58,7 +60,7 @@ class CycleRecords:
     @property
     def taken(self) -> int:
         """Rows the run log has written out (0 when nobody writes them out: the ring must hold the run)."""
-        return int(self._counters[1])
+        return self._counters[1]
 
     @taken.setter
     def taken(self, value: int) -> None:
