@@ -91,8 +91,7 @@ class LocalBus(can.BusABC):
         self._directory = channel_directory(self._channel)
         LocalBus._count += 1
         self._path = self._directory / f"{os.getpid()}.{LocalBus._count}"
-        self._poll = select.epoll()
-        self._joining = select.epoll()                    # the listener alone: a peer waits to be taken
+        self._poll = select.epoll()                       # the listener (a peer waits to be taken) and the peers
         self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         self._peers: dict[int, socket.socket] = {}        # by file descriptor
         self._sending: tuple = ()                         # the peers' items, for `send`
@@ -101,7 +100,6 @@ class LocalBus(can.BusABC):
             self._listener.listen(16)
             self._listener.setblocking(False)
             self._poll.register(self._listener, select.EPOLLIN)
-            self._joining.register(self._listener, select.EPOLLIN)
             for name in sorted(os.listdir(self._directory)):
                 if name != self._path.name:
                     self._connect(self._directory / name)
@@ -110,7 +108,8 @@ class LocalBus(can.BusABC):
             raise can.CanInitializationError(f"local bus {channel}: {exc}") from None
         self.overruns = 0               # frames a full peer queue did not take
         self.malformed = 0              # packets received that were no whole number of frames, dropped
-        self._ready: list[tuple[int, int]] = []
+        self._ready: list[tuple[int, int]] = []     # (fd, events) that a poll found readable, not read since
+        self._listening = self._listener.fileno()
         self._outbox = bytearray(MAX_BURST * FRAME_BYTES)               # the packet being sent
         self._packets = tuple(memoryview(self._outbox)[:n * FRAME_BYTES] for n in range(MAX_BURST + 1))
         self._inbox = bytearray(MAX_BURST * FRAME_BYTES)                # the packet being handed over
@@ -172,9 +171,17 @@ class LocalBus(can.BusABC):
         FRAME.pack_into(self._outbox, offset, cob, len(data), data)
 
     def _deliver(self, packet) -> None:
-        """One packet of frames to every peer."""
-        if self._joining.poll(0):
-            self._accept()
+        """One packet of frames to every peer, a peer that joined since included. The poll that
+        finds who joined also finds who has frames waiting, which the next read then reads
+        without a poll of its own (a frame that comes meanwhile is read by the read after)."""
+        ready = self._poll.poll(0)
+        if ready:
+            for fd, _ in ready:
+                if fd == self._listening:
+                    self._accept()
+                    ready = [entry for entry in ready if entry[0] != fd]
+                    break
+            self._ready = ready
         for fd, peer in self._sending:
             try:
                 peer.send(packet)
@@ -222,12 +229,14 @@ class LocalBus(can.BusABC):
         room = len(out) - MAX_PACKET
         while self._ready and at <= room:
             at += self._read(self._ready.pop()[0], out[at:])
+            if not self._ready:          # a packet each, then again: whoever has more is readable still
+                self._ready = self._poll.poll(0)
         return at // FRAME_BYTES
 
     def _read(self, fd: int, into) -> int:
         """One packet of `fd`'s into `into` if it has one: its length in bytes, 0 for none
-        (or one dropped as malformed)."""
-        if fd == self._listener.fileno():
+        (or one dropped as malformed). What else it holds, the next poll finds."""
+        if fd == self._listening:
             self._accept()
             self._ready += self._poll.poll(0)    # a peer that joined may have sent already
             return 0
@@ -243,7 +252,6 @@ class LocalBus(can.BusABC):
         if not size:                     # the peer closed its end
             self._drop(fd)
             return 0
-        self._ready.append((fd, 0))      # it may hold more: read it again before polling
         if size % FRAME_BYTES or size > MAX_PACKET:
             self.malformed += 1
             logger.debug("local bus %s: a packet of %d bytes dropped", self._channel, size)
@@ -264,7 +272,6 @@ class LocalBus(can.BusABC):
         for fd in tuple(self._peers):
             self._drop(fd)
         self._poll.close()
-        self._joining.close()
         self._listener.close()
         self._path.unlink(missing_ok=True)
 
