@@ -478,6 +478,7 @@ class DriveGroup:
             FRAME.pack_into(row, 0, msg.arbitration_id, len(msg.data), bytes(msg.data))
         packed_rpdo = np.ndarray((len(self.drives),), self.rpdo_layout.dtype, self._packed, 8, (FRAME_BYTES,))
         self._packed_controlword = packed_rpdo["controlword"]
+        self._controlword = None                                        # what they hold (None: not yet written)
         self._packed_target = packed_rpdo["target_position"]
         self._packed_cycle = self._packed[:len(self._cycle_frames)]
         self._received = np.zeros((RECEIVE_PACKETS * MAX_PACKET // FRAME_BYTES, FRAME_BYTES), np.uint8)
@@ -630,7 +631,9 @@ class DriveGroup:
             period = (self._cycles if cycle is None else cycle) // self._heartbeat_every
             beat = period != self._beat_period
         if self._send_frames is not None:
-            self._packed_controlword.fill(controlword)
+            if controlword != self._controlword:          # the frames keep it: written when it changes
+                self._packed_controlword.fill(controlword)
+                self._controlword = controlword
             self._packed_target[:] = targets
             self._send(self._send_frames, self._packed if beat else self._packed_cycle)
             if self._heartbeat_every:

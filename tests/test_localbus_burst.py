@@ -362,3 +362,54 @@ def test_the_capture_records_packets_across_the_rings_end_in_order_and_each_once
     assert [(m.arbitration_id, bytes(m.data).ljust(8, b"\0"), m.is_rx) for m in got] == expected
     stamps = [m.timestamp for m in got]
     assert stamps == sorted(stamps) and len(set(stamps)) == 12          # one stamp per packet, in order
+
+
+class CountingOperator:
+    """An operator nobody commands that notes the interpreter's allocated blocks at two cycles."""
+
+    def __init__(self, operator, at):
+        self.operator, self.at, self.cycle = operator, at, 0
+        self.blocks = [0] * len(at)
+
+    def step(self):
+        self.cycle += 1
+        if self.cycle in self.at:
+            self.blocks[self.at.index(self.cycle)] = sys.getallocatedblocks()
+        return self.operator.step()
+
+    def __getattr__(self, name):
+        return getattr(self.operator, name)
+
+
+def test_the_servo_cycle_keeps_nothing_per_cycle(channel):
+    from orthoglide.drivers.sim_drive import SimulatedDrivesProcess
+    from orthoglide.servo.loop import AxisChecks, Outcome, ServoLoop, StopRequest
+    from orthoglide.servo.operate import STATUS
+    from orthoglide.servo.shared import Slot
+    from orthoglide.servo.state import CycleRecords
+    from orthoglide.config.machine import load_machine
+    from orthoglide.data import shipped
+    from orthoglide.servo.process import drive_group
+    from servofeed import idle_operator, stop_here, whole_feed
+
+    machine = load_machine(shipped("machine.yaml"))
+    cycles = 6000
+    ring, records, status = Ring(FRAME, 1 << 15), CycleRecords(cycles + 10), Slot(STATUS)
+    with SimulatedDrivesProcess("local", channel, [d.node_id for d in machine.drives]):
+        bus = CapturedBus(can.Bus(interface="local", channel=channel), ring)
+        try:
+            with drive_group(machine, bus) as group:            # the shipped machine's drives, heartbeats
+                counts = group.bring_up()
+                targets = (counts[None, :] + 100 * np.arange(cycles)[:, None]).astype(np.int32)
+                checks = AxisChecks(("table", "slider_a", "slider_b"), np.full(3, 1e8), np.full(3, 0.002), 100)
+                operator = CountingOperator(idle_operator(), [1000, cycles - 1])
+                result = ServoLoop(group, whole_feed(targets), 0.001, checks, records, StopRequest(), stop_here,
+                                   operator, status).run()
+                group.bring_down()
+        finally:
+            bus.shutdown()
+            ring.close()
+            status.close()
+            records.close()
+    assert result.outcome is Outcome.COMPLETED, result.reason
+    assert operator.blocks[1] - operator.blocks[0] < 100          # nothing kept per cycle (5,000 cycles)

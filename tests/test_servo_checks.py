@@ -22,7 +22,9 @@ import pytest
 from orthoglide.drivers.drive import DriveGroup
 from orthoglide.drivers.sim_drive import SimulatedDrives
 from orthoglide.servo.loop import AxisChecks, Outcome, ServoLoop, StopRequest
-from orthoglide.servo.state import CycleRecords
+from orthoglide.servo.operate import STATUS, State
+from orthoglide.servo.shared import Slot
+from orthoglide.servo.state import ACTUAL, FOLLOWING_ERROR, GRID, RATE, SENT, STATE, STATUSWORD, TAU, CycleRecords
 from servofeed import idle_operator, stop_here, whole_feed
 
 NODES = (1, 2, 3)
@@ -128,6 +130,32 @@ def test_a_run_that_would_outlast_its_records_stops_as_a_fault_before_overflowin
     result = ServoLoop(group, whole_feed(targets), 0.001, checks, records, StopRequest(), stop_here, idle_operator()).run()
     assert result.outcome is Outcome.FAULT and result.reason == "the run outlasted its log capacity"
     assert result.stop_cycle == 200 and records.done == 200
+
+
+def test_each_cycle_is_published_whole_in_its_record_and_the_status_slot(rig):
+    sims, group, counts = rig
+    targets = (np.asarray(counts, np.int64)[None, :] + SLOPE * np.arange(400)[:, None]).astype(np.int32)
+    records, status = CycleRecords(500), Slot(STATUS)
+    checks = AxisChecks(("table", "slider_a", "slider_b"), np.full(3, COUNTS_PER_METER), np.full(3, LOOP_LIMIT), 100)
+    operator = idle_operator()
+    result = ServoLoop(group, whole_feed(targets), 0.001, checks, records, StopRequest(), stop_here, operator,
+                       status).run()
+    assert result.outcome is Outcome.COMPLETED and records.done == 400
+    rows = records.read(0, 400)
+    assert rows[:, SENT].tolist() == targets.tolist()                  # release i sent row i
+    assert np.all(np.diff(rows[:, GRID]) >= 1) and rows[:, TAU].tolist() == list(range(400))
+    assert np.all(rows[:, RATE] == 1.0) and np.all(rows[:, STATE] == State.RUNNING)
+    late = rows[-1]
+    assert late[STATUSWORD].tolist() == [0x1237] * 3                   # OPERATION ENABLED, following
+    # the last TPDOs answered SYNCs of the last few cycles: their positions within a few cycles' slope
+    assert np.all(np.abs(late[ACTUAL] - targets[-1]) <= 5 * SLOPE)
+    assert np.all(late[FOLLOWING_ERROR] >= 0) and np.all(late[FOLLOWING_ERROR] <= result.worst_following_error)
+    record = np.zeros((), STATUS)
+    assert status.read(record) == 2 * 400
+    assert (int(record["heartbeat"]), int(record["cycle"]), int(record["state"]), float(record["tau"]),
+            float(record["rate"]), float(record["override"])) == (399, 399, State.RUNNING, 400.0, 1.0, 1.0)
+    status.close()
+    records.close()
 
 
 @pytest.mark.parametrize("statusword,fatal,words", [

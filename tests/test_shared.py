@@ -13,7 +13,7 @@ import struct
 import numpy as np
 import pytest
 
-from orthoglide.servo.shared import Ring, Slot
+from orthoglide.servo.shared import Ring, Slot, packer
 
 RECORD = np.dtype([("index", "<u8"), ("check", "<u8"), ("targets", "<i4", 3), ("value", "<f8")])
 PACKED = struct.Struct("<QQ3id")                    # RECORD, byte for byte
@@ -62,6 +62,15 @@ def write_slot(name, count):
     for i in range(1, count + 1):
         fill(slot.begin(), i)
         slot.end()
+    slot.close()
+
+
+def pack_slot(name, count):
+    """`write_slot`'s records, each packed in one call."""
+    slot = Slot.attach(name, RECORD)
+    packed = packer(RECORD)
+    for i in range(1, count + 1):
+        slot.pack(packed, i, i * 7 + 3, i, -i, 2 * i, i / 4.0)
     slot.close()
 
 
@@ -116,9 +125,10 @@ def test_a_reader_that_falls_behind_is_told_what_it_lost_and_never_given_a_torn_
     assert taken > 0
 
 
-def test_a_slot_is_read_whole_while_another_process_rewrites_it():
+@pytest.mark.parametrize("write", [write_slot, pack_slot])
+def test_a_slot_is_read_whole_while_another_process_rewrites_it(write):
     slot = Slot(RECORD)
-    writer = CONTEXT.Process(target=write_slot, args=(slot.name, 300_000))
+    writer = CONTEXT.Process(target=write, args=(slot.name, 300_000))
     writer.start()
     out = np.zeros((), RECORD)
     reads, last = 0, 0
@@ -153,3 +163,15 @@ def test_a_ring_refuses_a_batch_larger_than_itself():
     with pytest.raises(ValueError, match="do not fit"):
         ring.write(np.zeros(5, RECORD))
     ring.close()
+
+
+def test_a_packer_writes_a_record_as_numpy_lays_it_out_and_refuses_what_it_cannot_pack():
+    record = np.zeros((), RECORD)
+    fill(record, 12345)
+    packed = packer(RECORD)
+    assert packed.format == PACKED.format
+    assert packed.pack(12345, 12345 * 7 + 3, 12345, -12345, 2 * 12345, 12345 / 4.0) == record.tobytes()
+    with pytest.raises(ValueError, match="no struct code"):
+        packer(np.dtype([("a", "<u8"), ("reason", "S8")]))
+    with pytest.raises(ValueError, match="not packed"):
+        packer(np.dtype([("a", "u1"), ("b", "<f8")], align=True))

@@ -31,6 +31,8 @@ class SetpointFeed:
     def __init__(self, ring: Ring, total: int):
         self.ring, self.total = ring, int(total)
         self.records, self.capacity = ring.records, ring.capacity
+        # the rows' fields as (capacity, axes) views, row k at k % capacity: what the loop reads each cycle
+        self.targets, self.velocity = ring.records["targets"], ring.records["velocity"]
 
     def has(self, k: int) -> bool:
         """Row k is in the ring (the producer has written it)."""

@@ -41,9 +41,8 @@ from orthoglide.drivers import cia402
 from orthoglide.servo.clock import BUSY_TAIL_S, CycleClock, CycleStats
 from orthoglide.servo.feed import SetpointFeed
 from orthoglide.servo.operate import PAUSE, STATUS, Code, Operator, State
-from orthoglide.servo.shared import Slot
-from orthoglide.servo.state import (ACTUAL, FOLLOWING_ERROR, GRID, LATENESS, RATE, SENT, STATE, STATUSWORD, TAU,
-                                    CycleRecords)
+from orthoglide.servo.shared import Slot, packer
+from orthoglide.servo.state import CycleRecords
 
 log = logging.getLogger(__name__)
 
@@ -199,9 +198,9 @@ class ServoLoop:
         exceeded = np.zeros(axes_count, bool)
         none_exceeded = exceeded.tobytes()
         records = self.records
-        rows, capacity = records.rows, records.capacity
+        capacity = records.capacity
         feed = self.feed
-        total = feed.total
+        total, feed_capacity, targets_of, velocity_of = feed.total, feed.capacity, feed.targets, feed.velocity
         stopping = None          # the controlled stop's targets, once asked for
         clock = self._clock = CycleClock(self.cycle_time, capacity=capacity, busy_tail_s=self.busy_tail_s)
         history = 1 << max(8, (4 * checks.feedback_timeout).bit_length())   # releases kept for the following error
@@ -217,7 +216,7 @@ class ServoLoop:
         limits, counts_per_meter, timeout = checks.following_error, checks.counts_per_meter, checks.feedback_timeout
         operator = self.operator
         status_slot = self.status
-        status_record = status_slot.record if status_slot is not None else np.zeros((), STATUS)
+        status_packer = packer(STATUS)
         per_row = self.counts_per_row
         p0 = np.zeros(axes_count)                          # the interpolation's arrays, made before the job
         p1 = np.zeros(axes_count)
@@ -299,15 +298,15 @@ class ServoLoop:
                     target[:] = stopping[0]
                 else:
                     u = tau - k
-                    row = feed.row(k)
+                    slot = k % feed_capacity
                     if u == 0.0:                                         # a whole row: the validated target
-                        target[:] = row["targets"]
+                        target[:] = targets_of[slot]
                     else:                                                # cubic Hermite in counts between rows
-                        following = feed.row(k + 1)
-                        np.copyto(p0, row["targets"])
-                        np.copyto(p1, following["targets"])
-                        np.multiply(row["velocity"], per_row, out=m0)
-                        np.multiply(following["velocity"], per_row, out=m1)
+                        following = (k + 1) % feed_capacity
+                        np.copyto(p0, targets_of[slot])
+                        np.copyto(p1, targets_of[following])
+                        np.multiply(velocity_of[slot], per_row, out=m0)
+                        np.multiply(velocity_of[following], per_row, out=m1)
                         np.subtract(p1, p0, out=c2)
                         np.multiply(c2, -2.0, out=c3)
                         c3 += m0
@@ -364,7 +363,7 @@ class ServoLoop:
                         # then following the target of cycle r - 1
                         np.bitwise_and(received, history - 1, out=followed)
                         followed += offsets
-                        np.take(flat_sent, followed, out=expected)
+                        flat_sent.take(followed, out=expected)
                         np.subtract(actual, expected, out=error)
                         np.abs(error, out=error)
                         error /= counts_per_meter
@@ -374,29 +373,11 @@ class ServoLoop:
                             axis = int(np.argmax(error / limits))
                             fault = (f"drive {drives.node_ids[axis]} ({checks.names[axis]}): following error "
                                      f"{error[axis] * 1e3:.3f} mm exceeds {limits[axis] * 1e3:g} mm")
-            row = rows[i % capacity]
-            row[GRID] = grid
-            row[LATENESS] = clock.last_lateness_ns / 1000.0
-            row[SENT] = target
-            row[STATUSWORD] = status
-            row[ACTUAL] = actual
-            row[FOLLOWING_ERROR] = error
-            row[TAU] = at
-            row[RATE] = rate
-            row[STATE] = operator.state
-            records.done = i + 1
+            records.put(i, grid, clock.last_lateness_ns / 1000.0, *target.tolist(), *status.tolist(),
+                        *actual.tolist(), *error.tolist(), at, rate, operator.state)
             if status_slot is not None:
-                status_slot.begin()
-                status_record["heartbeat"] = i
-                status_record["echo"] = operator.echo
-                status_record["cycle"] = i
-                status_record["state"] = operator.state
-                status_record["tau"] = tau
-                status_record["rate"] = rate
-                status_record["override"] = operator.override
-                status_record["pause"] = operator.pause
-                status_record["tool"] = operator.tool
-                status_slot.end()
+                status_slot.pack(status_packer, i, operator.echo, i, operator.state, tau, rate, operator.override,
+                                 operator.pause, operator.tool)
             if fault is not None:
                 return Outcome.FAULT, fault, i, worst
         return outcome, reason, stop_cycle, worst

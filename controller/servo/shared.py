@@ -23,6 +23,7 @@ aligned 8-byte word, read and written whole.
 
 from __future__ import annotations
 
+import math
 import struct
 import time
 from multiprocessing import shared_memory
@@ -42,6 +43,28 @@ def words(buffer, count: int, offset: int = 0) -> memoryview:
     so that the block can be closed while it exists (it must not be used after)."""
     return memoryview(np.ndarray((count,), "<u8", buffer, offset)).cast("B").cast("Q")
 
+
+
+_STRUCT_CODES = {("u", 1): "B", ("i", 1): "b", ("u", 2): "H", ("i", 2): "h", ("u", 4): "I", ("i", 4): "i",
+                 ("u", 8): "Q", ("i", 8): "q", ("f", 4): "f", ("f", 8): "d"}
+
+
+def packer(dtype: np.dtype) -> struct.Struct:
+    """A `struct` that packs a record of `dtype` (numeric fields, arrays of them flat, no padding) byte
+    for byte: a record written in one call from Python values, where a numpy store per field costs a call."""
+    dtype = np.dtype(dtype)
+    codes = []
+    for name in dtype.names:
+        field = dtype.fields[name][0]
+        scalar = field.base
+        code = _STRUCT_CODES.get((scalar.kind, scalar.itemsize))
+        if code is None or scalar.byteorder == ">":
+            raise ValueError(f"field {name} ({field}) has no struct code")
+        codes.append(f"{math.prod(field.shape)}{code}" if field.shape else code)
+    packed = struct.Struct("<" + "".join(codes))
+    if packed.size != dtype.itemsize:
+        raise ValueError(f"{dtype} is not packed: {dtype.itemsize} bytes, its fields {packed.size}")
+    return packed
 
 
 class _Block:
@@ -192,6 +215,12 @@ class Slot(_Block):
     def write(self, record) -> None:
         self.begin()[()] = record
         self.end()
+
+    def pack(self, packed: struct.Struct, *values) -> None:
+        """Write the record from its fields' values, packed by `packed` (`packer(dtype)`) in one call."""
+        self._sequence[0] += 1
+        packed.pack_into(self.memory.buf, _SEQUENCE.itemsize, *values)
+        self._sequence[0] += 1
 
     def read(self, out: np.ndarray, attempts: int = 1000) -> int:
         """Copy the record whole into `out` (a 0-d array of the dtype); its sequence number.

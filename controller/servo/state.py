@@ -7,6 +7,7 @@ waits for them and they never see half a row.
 
 from __future__ import annotations
 
+import struct
 from multiprocessing import shared_memory
 
 import numpy as np
@@ -38,6 +39,7 @@ class CycleRecords:
         self._owner = create
         self._counters = words(self.memory.buf, 2)
         self.rows = np.ndarray((capacity, len(COLUMNS)), np.float64, self.memory.buf, 16)
+        self._row = struct.Struct(f"<{len(COLUMNS)}d")
         if create:
             self._counters[0] = self._counters[1] = 0
 
@@ -65,6 +67,11 @@ class CycleRecords:
     @taken.setter
     def taken(self, value: int) -> None:
         self._counters[1] = value
+
+    def put(self, i: int, *values: float) -> None:
+        """Release i's row from its `COLUMNS` values, in one call, then publish it (`done` = i + 1)."""
+        self._row.pack_into(self.memory.buf, 16 + (i % len(self.rows)) * self._row.size, *values)
+        self._counters[0] = i + 1
 
     def read(self, start: int, stop: int) -> np.ndarray:
         """A copy of rows [start, stop), which must be within the last `capacity` done."""
