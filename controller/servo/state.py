@@ -7,9 +7,12 @@ waits for them and they never see half a row.
 
 from __future__ import annotations
 
+import struct
 from multiprocessing import shared_memory
 
 import numpy as np
+
+from orthoglide.servo.shared import words
 
 COLUMNS = ("grid_cycle", "lateness_us", "sent1", "sent2", "sent3", "status1", "status2", "status3",
            "actual1", "actual2", "actual3", "following_error1", "following_error2", "following_error3",
@@ -34,10 +37,11 @@ class CycleRecords:
         size = 16 + 8 * capacity * len(COLUMNS)
         self.memory = shared_memory.SharedMemory(name=name, create=create, size=size if create else 0)
         self._owner = create
-        self._counters = np.ndarray((2,), np.uint64, self.memory.buf, 0)
+        self._counters = words(self.memory.buf, 2)
         self.rows = np.ndarray((capacity, len(COLUMNS)), np.float64, self.memory.buf, 16)
+        self._row = struct.Struct(f"<{len(COLUMNS)}d")
         if create:
-            self._counters[:] = 0
+            self._counters[0] = self._counters[1] = 0
 
     @property
     def name(self) -> str:
@@ -49,7 +53,7 @@ class CycleRecords:
 
     @property
     def done(self) -> int:
-        return int(self._counters[0])
+        return self._counters[0]
 
     @done.setter
     def done(self, value: int) -> None:
@@ -58,11 +62,16 @@ class CycleRecords:
     @property
     def taken(self) -> int:
         """Rows the run log has written out (0 when nobody writes them out: the ring must hold the run)."""
-        return int(self._counters[1])
+        return self._counters[1]
 
     @taken.setter
     def taken(self, value: int) -> None:
         self._counters[1] = value
+
+    def put(self, i: int, *values: float) -> None:
+        """Release i's row from its `COLUMNS` values, in one call, then publish it (`done` = i + 1)."""
+        self._row.pack_into(self.memory.buf, 16 + (i % len(self.rows)) * self._row.size, *values)
+        self._counters[0] = i + 1
 
     def read(self, start: int, stop: int) -> np.ndarray:
         """A copy of rows [start, stop), which must be within the last `capacity` done."""
