@@ -44,7 +44,6 @@ def words(buffer, count: int, offset: int = 0) -> memoryview:
     return memoryview(np.ndarray((count,), "<u8", buffer, offset)).cast("B").cast("Q")
 
 
-
 _STRUCT_CODES = {("u", 1): "B", ("i", 1): "b", ("u", 2): "H", ("i", 2): "h", ("u", 4): "I", ("i", 4): "i",
                  ("u", 8): "Q", ("i", 8): "q", ("f", 4): "f", ("f", 8): "d"}
 
