@@ -57,6 +57,49 @@ from .pdo import PdoLayout, PdoLayoutError
 
 logger = logging.getLogger(__name__)
 
+
+def send_periodic(bus: can.BusABC, message: can.Message, period: float):
+    """`message` every `period` s until the returned task's `stop()`, through frames the bus refuses.
+
+    An interface with periodic sending of its own (SocketCAN's kernel broadcast manager)
+    does it. Elsewhere python-can's task is a thread that stops, raising, at the first frame
+    the bus refuses (a transmit queue full for a moment): the controller's heartbeat would
+    end there, during bring-up or homing, and every drive stop a consumer time later. So
+    there a thread of ours sends it (`PeriodicFrame`).
+    """
+    if type(bus)._send_periodic_internal is not can.BusABC._send_periodic_internal:
+        return bus.send_periodic(message, period)
+    return PeriodicFrame(bus, message, period)
+
+
+class PeriodicFrame:
+    """A frame sent every period on absolute deadlines by a thread of its own; a frame the bus
+    refuses is logged and the next goes out on time. A bus that refuses them for longer than
+    the drives' heartbeat consumer time still stops the drives: that is the watchdog's job."""
+
+    def __init__(self, bus: can.BusABC, message: can.Message, period: float):
+        self.refused = 0
+        self._stopped = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(bus, message, period), daemon=True,
+                                        name=f"periodic frame 0x{message.arbitration_id:03X}")
+        self._thread.start()
+
+    def _run(self, bus: can.BusABC, message: can.Message, period: float) -> None:
+        due = time.monotonic()
+        while not self._stopped.is_set():
+            try:
+                bus.send(message)
+            except can.CanError as exc:
+                self.refused += 1
+                logger.warning("the bus refused frame 0x%03X (%s); the next goes out in %g s",
+                               message.arbitration_id, exc, period)
+            due += period
+            self._stopped.wait(max(0.0, due - time.monotonic()))
+
+    def stop(self) -> None:
+        self._stopped.set()
+        self._thread.join()
+
 RECEIVE_PACKETS = 4                # whole packets the cyclic reader takes per call (what is left: next cycle)
 _TPDO, _EMCY, _HEARTBEAT, _OUTPUT = range(4)    # what a frame received in the cyclic phase is
 _NOTIFIER_CYCLE = 0.02             # s: longest receive wait, so that close() is prompt
@@ -442,7 +485,7 @@ class DriveGroup:
         self._output_watchdog = (watchdog_configuration(
             controller_node_id, HEARTBEAT_TIMEOUT_PERIODS * controller_heartbeat_period)[0]
             if controller_node_id is not None else None)
-        self._heartbeat: canopen.network.PeriodicMessageTask | None = None
+        self._heartbeat = None                          # the controller's heartbeat task while it runs
         self._retry_until = 0.0
         self.send_retries = 0           # cyclic frames sent again after the bus refused them
         self.feedback = Feedback(self.node_ids, self.tpdo_layout)
@@ -501,9 +544,9 @@ class DriveGroup:
         """Start receiving and, with a controller node id, producing the controller's heartbeat."""
         self.network.notifier = can.Notifier(self.bus, self.network.listeners, self.network.NOTIFIER_CYCLE)
         if heartbeat and self.controller_node_id is not None:
-            self._heartbeat = self.network.send_periodic(
-                frames.HEARTBEAT + self.controller_node_id, frames.encode_heartbeat(ds.NMT_OPERATIONAL),
-                self.controller_heartbeat_period)
+            beat = can.Message(arbitration_id=frames.HEARTBEAT + self.controller_node_id, is_extended_id=False,
+                               data=frames.encode_heartbeat(ds.NMT_OPERATIONAL))
+            self._heartbeat = send_periodic(self.bus, beat, self.controller_heartbeat_period)
         return self
 
     def close(self) -> None:

@@ -15,7 +15,7 @@ import pytest
 
 from orthoglide.drivers import cia402 as ds
 from orthoglide.drivers import frames
-from orthoglide.drivers.drive import DriveError, DriveGroup, csp_configuration
+from orthoglide.drivers.drive import DriveError, DriveGroup, PeriodicFrame, csp_configuration, send_periodic
 from orthoglide.drivers.feedback import Feedback
 from orthoglide.drivers.sim_drive import SimulatedDrives
 from orthoglide.servo.clock import CycleClock
@@ -264,3 +264,29 @@ def test_feedback_copies_each_tpdo_into_its_drives_slot_and_counts_the_syncs_ans
 def test_csp_configuration_refuses_what_the_objects_cannot_carry(cycle_time, heartbeat, window):
     with pytest.raises(ValueError):
         csp_configuration(1, cycle_time, heartbeat, window)
+
+
+def test_the_controllers_heartbeat_goes_on_through_frames_the_bus_refuses():
+    """A transmit queue full for two beats: python-can's own periodic task would stop at the
+    first (and the drives a consumer time later); ours logs it and beats on time."""
+    import adapterbus
+    channel = f"beats-{uuid.uuid4().hex[:8]}"
+    sender = adapterbus.AdapterBus(channel, refuse_from=0, refuse_count=2)
+    listener = can.Bus(interface="virtual", channel=channel)
+    beat = can.Message(arbitration_id=frames.HEARTBEAT + 127, is_extended_id=False,
+                       data=frames.encode_heartbeat(ds.NMT_OPERATIONAL))
+    try:
+        task = send_periodic(sender, beat, 0.01)
+        try:
+            time.sleep(0.2)
+        finally:
+            task.stop()
+        received = []
+        while (msg := listener.recv(0)) is not None:
+            received.append(msg)
+        assert isinstance(task, PeriodicFrame) and task.refused == 2
+        assert 14 <= len(received) <= 20 and {m.arbitration_id for m in received} == {0x77F}
+        assert listener.recv(0.05) is None               # stopped
+    finally:
+        sender.shutdown()
+        listener.shutdown()
