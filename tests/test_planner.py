@@ -323,3 +323,22 @@ def test_the_optimum_near_a_known_one_is_the_full_searchs(job):
         c_got = redundancy.admissible_cost(machine, near[reachable], got[reachable])[0]
         c_full = redundancy.admissible_cost(machine, near[reachable], full[reachable])[0]
         assert np.all(c_got <= c_full * (1 + 1e-9)), np.max(c_got / c_full)
+
+
+def test_global_run_slower_keeps_its_poses_along_the_path_and_a_fast_table_job_runs(job_files):
+    """A table fast enough (5 m/s, 40 m/s^2) that global's schedule drives the sliders past their
+    acceleration: slowed down, it is the same B-spline on knots further apart (the poses along
+    the path unchanged, every axis slower together), so the check finds the scale that fits.
+    Planned again at each slower timing, the table used its limits again and the job was refused
+    as needing more than 8 times."""
+    from orthoglide.run.checks import checked_stream
+    machine = machine_text(**{"table:    {min": "table:    {min: -1.0, max: 1.0, max_velocity: 5.0, "
+                                                 "max_acceleration: 40.0, max_jerk: 100.0}"})
+    job = load_job(job_files(PAPER_JOB_TEXT.replace("optimal", "global"), machine))
+    one, slow = schedule_job(job), schedule_job(job, time_scale=2.5)
+    t = np.linspace(0.0, one.duration, 2001)
+    assert slow.duration == pytest.approx(2.5 * one.duration, rel=1e-12)
+    assert np.allclose(slow.spline(2.5 * t), one.spline(t), rtol=0, atol=1e-12)
+    assert np.allclose(slow.xy(2.5 * t), one.xy(t), rtol=0, atol=1e-12)
+    check, _ = checked_stream(job, job.machine.home, seconds=3.0)
+    assert 1.0 < check.time_scale < 8.0

@@ -142,6 +142,16 @@ def schedule_job(job: Job, strategy: str | None = None, *, step: float | None = 
     strategy = strategy or job.strategy
     if strategy not in ("fixed", "optimal", "least_norm", "global"):
         raise PlanError(f"unknown strategy '{strategy}'")
+    if strategy == "global" and time_scale != 1.0:
+        # the table's schedule at the job's own timing, run slower: rho1(t / scale) is the same
+        # B-spline on knots `scale` times apart, so the poses along the path stay the same and
+        # every axis slows down together, as for the other strategies (planned again at the
+        # slower timing, the table would use its limits again, and the sliders with it)
+        whole = schedule_job(job, strategy, step=step)
+        spline = replace(whole.spline, interval=whole.spline.interval * time_scale)
+        slower = _schedule(job, strategy, whole.blended, whole.law.scaled(time_scale), step or machine.motion.cycle_time,
+                           whole.start, spline=spline)
+        return replace(slower, notes=whole.notes)
     blended, law = timed_path(job)
     step = step or machine.motion.cycle_time
     if strategy == "optimal" and job.initial_table_position is not None:
@@ -161,7 +171,8 @@ def schedule_job(job: Job, strategy: str | None = None, *, step: float | None = 
     return schedule
 
 
-def _schedule(job: Job, strategy: str, blended: BlendedPath, law: TimeLaw, step: float, start: float) -> Schedule:
+def _schedule(job: Job, strategy: str, blended: BlendedPath, law: TimeLaw, step: float, start: float,
+              spline: redundancy.BSpline | None = None) -> Schedule:
     machine = job.machine
     count = sample_count(law.duration, step)
     notes: list[str] = []
@@ -174,7 +185,7 @@ def _schedule(job: Job, strategy: str, blended: BlendedPath, law: TimeLaw, step:
         schedule = replace(schedule, least_norm=redundancy.least_norm_nodes(machine, path.point, path.tangent,
                                                                             length, start))
     elif strategy == "global":
-        schedule = replace(schedule, spline=_global(schedule, notes))
+        schedule = replace(schedule, spline=spline or _global(schedule, notes))
     return replace(schedule, notes=tuple(notes))
 
 
