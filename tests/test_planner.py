@@ -342,3 +342,19 @@ def test_global_run_slower_keeps_its_poses_along_the_path_and_a_fast_table_job_r
     assert np.allclose(slow.xy(2.5 * t), one.xy(t), rtol=0, atol=1e-12)
     check, _ = checked_stream(job, job.machine.home, seconds=3.0)
     assert 1.0 < check.time_scale < 8.0
+
+
+def test_global_plans_the_table_within_the_streams_limits_its_jerk_included(job_files):
+    """The table schedule is made at the stream's limits (the rate reserve's share kept), and its
+    knots far enough apart that the curve's jerk, a third difference over dt^3, keeps the
+    table's: a slow table whose jerk binds (0.3 m/s, 0.2 m/s^2, 0.6 m/s^3)."""
+    machine = machine_text(**{"table:    {min": "table:    {min: -1.0, max: 1.0, max_velocity: 0.3, "
+                                                 "max_acceleration: 0.2, max_jerk: 0.6}"})
+    job = load_job(job_files(PAPER_JOB_TEXT.replace("optimal", "global"), machine))
+    stream = job.machine.reserved().joints[0]
+    spline = schedule_job(job).spline
+    dt, c = spline.interval, spline.control
+    assert np.abs(np.diff(c)).max() <= stream.max_velocity * dt * (1 + 1e-9)
+    assert np.abs(np.diff(c, 2)).max() <= stream.max_acceleration * dt * dt * (1 + 1e-9)
+    assert np.abs(np.diff(c, 2)).max() > 0.9 * stream.max_acceleration * dt * dt      # it does use them
+    assert np.abs(np.diff(c, 3)).max() <= stream.max_jerk * dt ** 3 * (1 + 1e-9)

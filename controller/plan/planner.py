@@ -293,7 +293,8 @@ def _global(schedule: Schedule, notes: list[str]) -> redundancy.BSpline:
     # what the poses are checked against after all.
     margin = machine.motion.singularity_margin
     for guard in GLOBAL_MARGIN_GUARDS:
-        knots_machine = replace(machine, motion=replace(machine.motion, singularity_margin=margin * guard))
+        # the table within the stream's own limits (the rate reserve's share kept for the ramps)
+        knots_machine = replace(machine.reserved(), motion=replace(machine.motion, singularity_margin=margin * guard))
         if guard > 1 and job.initial_table_position is None:
             start = float(redundancy.per_point_optimum(knots_machine, schedule.xy(np.zeros(1)), job.objective)[0])
         try:

@@ -30,6 +30,7 @@ GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 WINDOW_KNOTS = 256          # `global`'s receding window: about 23 s of path on the shipped machine
 OVERLAP_KNOTS = 96          # knots of each window that the next one plans again
 COST_BLOCK = 16             # knots whose costs are evaluated together
+MAX_ACCELERATION_BINS = 16  # `global`'s knots at most this many grid cells of acceleration apart (the moves per knot)
 COST_DEPTH = 2              # `global`'s windows whose costs a child evaluates ahead of the one being solved
 COST_DTYPE = np.float32     # `global`'s costs and totals: single precision halves the memory its passes go through
 EDGE_BISECTIONS = 30        # a grid cell of 32 mm halved 30 times: 3e-11 m
@@ -416,7 +417,10 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     schedules that reach that worst value. Start and end are at rest.
 
     The grid has `grid_cells` cells over the table's travel; the knot interval is chosen
-    so that the acceleration limit spans `acceleration_bins` cells per knot. The curve's
+    so that the acceleration limit spans `acceleration_bins` cells per knot, or more (up to
+    `MAX_ACCELERATION_BINS`) where the table's jerk needs them: the curve's jerk on a span
+    is the third difference of c over dt^3, at most 2 a_max / dt, so dt >= 2 a_max / j_max
+    keeps it within the limit. The curve's
     values at a knot lie on a grid six times finer (c_k plus a sixth of the second
     difference), so the costs are evaluated there, once for all the transitions that share
     a value, and kept in single precision (kappa to 1e-7 of itself).
@@ -430,7 +434,9 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     """
     table = machine.joints[0]
     grid_step = (table.soft_max - table.soft_min) / grid_cells
-    knots = max(2, int(np.ceil(duration / np.sqrt(acceleration_bins * grid_step / table.max_acceleration))))
+    jerk_bins = 4.0 * table.max_acceleration ** 3 / (table.max_jerk ** 2 * grid_step)    # dt = 2 a_max / j_max
+    bins = min(max(acceleration_bins, int(np.ceil(jerk_bins - 1e-9))), MAX_ACCELERATION_BINS)
+    knots = max(2, int(np.ceil(duration / np.sqrt(bins * grid_step / table.max_acceleration))))
     dt = duration / knots
     a = int(np.floor(table.max_acceleration * dt * dt / grid_step + 1e-9))   # acceleration bins
     w = int(np.floor(table.max_velocity * dt / grid_step + 1e-9))             # velocity bins
