@@ -417,13 +417,14 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     schedules that reach that worst value. Start and end are at rest.
 
     The grid has `grid_cells` cells over the table's travel; the knot interval is chosen
-    so that the acceleration limit spans `acceleration_bins` cells per knot, or more (up to
-    `MAX_ACCELERATION_BINS`) where the table's jerk needs them: the curve's jerk on a span
-    is the third difference of c over dt^3, at most 2 a_max / dt, so dt >= 2 a_max / j_max
-    keeps it within the limit. The curve's
-    values at a knot lie on a grid six times finer (c_k plus a sixth of the second
-    difference), so the costs are evaluated there, once for all the transitions that share
-    a value, and kept in single precision (kappa to 1e-7 of itself).
+    so that the acceleration limit spans `acceleration_bins` cells per knot, or more where
+    the table's jerk needs them: the curve's jerk on a span is the third difference of c
+    over dt^3, at most 2 a_max / dt, so knots at least 2 a_max / j_max apart keep it within
+    the limit (up to `MAX_ACCELERATION_BINS` cells of acceleration per knot; beyond, the
+    setpoint stage's slow-down keeps it). The curve's values at a knot lie on a grid six
+    times finer (c_k plus a sixth of the second difference), so the costs are evaluated
+    there, once for all the transitions that share a value, and kept in single precision
+    (kappa to 1e-7 of itself).
 
     A job of more than `window` knots is solved in receding windows of `window` knots:
     each window starts from the state the previous one committed, ends free (the last at
@@ -434,9 +435,10 @@ def global_schedule(machine: Machine, xy_at, duration: float, rho1_start: float,
     """
     table = machine.joints[0]
     grid_step = (table.soft_max - table.soft_min) / grid_cells
-    jerk_bins = 4.0 * table.max_acceleration ** 3 / (table.max_jerk ** 2 * grid_step)    # dt = 2 a_max / j_max
-    bins = min(max(acceleration_bins, int(np.ceil(jerk_bins - 1e-9))), MAX_ACCELERATION_BINS)
-    knots = max(2, int(np.ceil(duration / np.sqrt(bins * grid_step / table.max_acceleration))))
+    spacing = np.sqrt(acceleration_bins * grid_step / table.max_acceleration)
+    for_jerk = min(2.0 * table.max_acceleration / table.max_jerk,
+                   np.sqrt(MAX_ACCELERATION_BINS * grid_step / table.max_acceleration))
+    knots = max(2, int(np.ceil(duration / spacing)) if for_jerk <= spacing else int(duration / for_jerk))
     dt = duration / knots
     a = int(np.floor(table.max_acceleration * dt * dt / grid_step + 1e-9))   # acceleration bins
     w = int(np.floor(table.max_velocity * dt / grid_step + 1e-9))             # velocity bins
