@@ -16,7 +16,12 @@ The tail is spun, not slept: it costs the core (`CycleStats.spin_us`, about 160 
 tens of microseconds, PREEMPT_RT, takes a shorter one: ``busy_tail_s``). A tail that
 follows the overshoot (up when a sleep reaches it, down otherwise) was tried: it spun
 about 98 us instead, and the 99.9th percentile of lateness doubled; so did a timer
-slack of 1 ns (prctl PR_SET_TIMERSLACK) against the default.
+slack of 1 ns (prctl PR_SET_TIMERSLACK) against the default. So was working in the tail
+instead of spinning it (the loop reading the drives' frames, or all of its feedback
+checks, before the release when enough of the tail is left): the servo process's CPU
+fell from 0.35 to 0.24-0.32 of a core, but after a sleep that work takes 80-240 us at
+p50-p99 (cold caches) against a tail of which 164 us is left at p50, and the loop's p99
+lateness went from a few us to 50-96 us.
 
 Lateness and the missed-cycle policy, stated once here for the loop and the benchmark:
 
