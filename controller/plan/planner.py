@@ -142,16 +142,6 @@ def schedule_job(job: Job, strategy: str | None = None, *, step: float | None = 
     strategy = strategy or job.strategy
     if strategy not in ("fixed", "optimal", "least_norm", "global"):
         raise PlanError(f"unknown strategy '{strategy}'")
-    if strategy == "global" and time_scale != 1.0:
-        # the table's schedule at the job's own timing, run slower: rho1(t / scale) is the same
-        # B-spline on knots `scale` times apart, so the poses along the path stay the same and
-        # every axis slows down together, as for the other strategies (planned again at the
-        # slower timing, the table would use its limits again, and the sliders with it)
-        whole = schedule_job(job, strategy, step=step)
-        spline = replace(whole.spline, interval=whole.spline.interval * time_scale)
-        slower = _schedule(job, strategy, whole.blended, whole.law.scaled(time_scale), step or machine.motion.cycle_time,
-                           whole.start, spline=spline)
-        return replace(slower, notes=whole.notes)
     blended, law = timed_path(job)
     step = step or machine.motion.cycle_time
     if strategy == "optimal" and job.initial_table_position is not None:
@@ -161,14 +151,27 @@ def schedule_job(job: Job, strategy: str | None = None, *, step: float | None = 
     start = _start_table_position(job, blended.path.point(law.sample(np.zeros(1))[0]))
     if strategy in ("fixed", "optimal"):
         law = _bounded_law(job, blended, law, _rho_at(job, strategy, start)) or law
-    schedule = _schedule(job, strategy, blended, law.scaled(time_scale), step, start)
+    schedule = _schedule(job, strategy, blended, law, step, start)
     if strategy == "global":
-        spline, law0 = schedule.spline, schedule.law
+        spline = schedule.spline
         bounded = _bounded_law(job, blended, law,        # the table where the first plan has it at each s
-                               lambda points, s: kin.inverse(machine.geometry, points, spline(law0.time_at(s))))
+                               lambda points, s: kin.inverse(machine.geometry, points, spline(law.time_at(s))))
         if bounded is not None:
-            schedule = _schedule(job, strategy, blended, bounded.scaled(time_scale), step, start)
-    return schedule
+            schedule = _schedule(job, strategy, blended, bounded, step, start)
+    return schedule if time_scale == 1.0 else slowed(schedule, time_scale)
+
+
+def slowed(schedule: Schedule, scale: float) -> Schedule:
+    """The schedule run `scale` times slower, s'(t) = s(t / scale), with nothing planned again:
+    the poses along the path stay the same and every axis slows down together (`global`'s
+    table is the same B-spline on knots `scale` times apart; planned again at the slower
+    timing, it would use the table's limits again, and the sliders' rates with it)."""
+    spline = schedule.spline
+    if spline is not None:
+        spline = replace(spline, interval=spline.interval * scale)
+    slower = _schedule(schedule.job, schedule.strategy, schedule.blended, schedule.law.scaled(scale), schedule.step,
+                       schedule.start, spline=spline)
+    return replace(slower, notes=schedule.notes)
 
 
 def _schedule(job: Job, strategy: str, blended: BlendedPath, law: TimeLaw, step: float, start: float,

@@ -24,7 +24,7 @@ from orthoglide.drivers.feedback import HEARTBEAT_TIMEOUT_PERIODS
 from orthoglide.model import kinematics as kin
 from orthoglide.model.path import ToolEvent
 from orthoglide.model.differences import ORDERS, UNITS, differences
-from orthoglide.plan.planner import Plan, PlanError, Schedule, plan_job, schedule_job
+from orthoglide.plan.planner import Plan, PlanError, Schedule, plan_job, schedule_job, slowed
 from orthoglide.stream import chunks as ch
 from orthoglide.stream import setpoints as sp
 from orthoglide.stream.ahead import windows_ahead
@@ -189,10 +189,10 @@ def checked_stream(job: Job, start_pose: np.ndarray | None, *, keep: bool = Fals
     """
     machine = job.machine
     generated = machine.reserved().limits                # the stream's limits: the rest is the rate ramps'
-    scale, planned_duration = 1.0, None
+    scale, whole = 1.0, schedule_job(job)
+    planned_duration = whole.duration
     while True:
-        schedule = schedule_job(job, time_scale=scale)
-        planned_duration = schedule.duration if planned_duration is None else planned_duration
+        schedule = whole if scale == 1.0 else slowed(whole, scale)      # the same poses, slower: nothing planned again
         builder = ch.StreamBuilder(schedule, start_pose)
         plan_use = np.zeros((3, 3))
         followed: sp.SetpointError | None = None     # a segment that cannot be followed: first in the whole job
