@@ -57,6 +57,22 @@ from .pdo import PdoLayout, PdoLayoutError
 
 logger = logging.getLogger(__name__)
 
+RECEIVE_PACKETS = 4                # whole packets the cyclic reader takes per call (what is left: next cycle)
+_TPDO, _EMCY, _HEARTBEAT, _OUTPUT = range(4)    # what a frame received in the cyclic phase is
+_NOTIFIER_CYCLE = 0.02             # s: longest receive wait, so that close() is prompt
+SEND_RETRY_FRACTION = 0.5          # of a cycle: how long a refused cyclic frame is sent again
+SEND_RETRY_PAUSE = 50e-6           # s between two tries (a frame is 47 to 135 us at 1 Mbit/s)
+SEND_RETRY_TRIES = 4               # tries of a refused frame, however long the pauses took
+SDO_RETRY_PAUSE = 0.005            # s between two tries of an SDO frame the bus refused
+MODE_SWITCH_TIMEOUT = 1.0          # s: longest 0x6061 may take to show CSP (canopen waits 0.5 s)
+NMT_RESETS = {'node': ds.NMT_RESET_NODE, 'communication': ds.NMT_RESET_COMMUNICATION, 'none': None}
+#: What the controller writes to 0x6007 (where the drive has it): a lost controller is a fault.
+ABORT_CONNECTION = ds.ABORT_CONNECTION_FAULT
+#: Objects a drive must have for the controller to run it in CSP.
+REQUIRED = (ds.CONTROLWORD, ds.STATUSWORD, ds.MODES_OF_OPERATION, ds.MODES_OF_OPERATION_DISPLAY,
+            ds.POSITION_ACTUAL_VALUE, ds.TARGET_POSITION, ds.RPDO1_COB_ID, ds.TPDO1_COB_ID,
+            ds.RPDO1_MAPPED_OBJECTS, ds.TPDO1_MAPPED_OBJECTS, ds.PRODUCER_HEARTBEAT_TIME)
+
 
 def send_periodic(bus: can.BusABC, message: can.Message, period: float):
     """`message` every `period` s until the returned task's `stop()`, through frames the bus refuses.
@@ -99,22 +115,6 @@ class PeriodicFrame:
     def stop(self) -> None:
         self._stopped.set()
         self._thread.join()
-
-RECEIVE_PACKETS = 4                # whole packets the cyclic reader takes per call (what is left: next cycle)
-_TPDO, _EMCY, _HEARTBEAT, _OUTPUT = range(4)    # what a frame received in the cyclic phase is
-_NOTIFIER_CYCLE = 0.02             # s: longest receive wait, so that close() is prompt
-SEND_RETRY_FRACTION = 0.5          # of a cycle: how long a refused cyclic frame is sent again
-SEND_RETRY_PAUSE = 50e-6           # s between two tries (a frame is 47 to 135 us at 1 Mbit/s)
-SEND_RETRY_TRIES = 4               # tries of a refused frame, however long the pauses took
-SDO_RETRY_PAUSE = 0.005            # s between two tries of an SDO frame the bus refused
-MODE_SWITCH_TIMEOUT = 1.0          # s: longest 0x6061 may take to show CSP (canopen waits 0.5 s)
-NMT_RESETS = {'node': ds.NMT_RESET_NODE, 'communication': ds.NMT_RESET_COMMUNICATION, 'none': None}
-#: What the controller writes to 0x6007 (where the drive has it): a lost controller is a fault.
-ABORT_CONNECTION = ds.ABORT_CONNECTION_FAULT
-#: Objects a drive must have for the controller to run it in CSP.
-REQUIRED = (ds.CONTROLWORD, ds.STATUSWORD, ds.MODES_OF_OPERATION, ds.MODES_OF_OPERATION_DISPLAY,
-            ds.POSITION_ACTUAL_VALUE, ds.TARGET_POSITION, ds.RPDO1_COB_ID, ds.TPDO1_COB_ID,
-            ds.RPDO1_MAPPED_OBJECTS, ds.TPDO1_MAPPED_OBJECTS, ds.PRODUCER_HEARTBEAT_TIME)
 
 
 class DriveError(Exception):
@@ -544,9 +544,7 @@ class DriveGroup:
         """Start receiving and, with a controller node id, producing the controller's heartbeat."""
         self.network.notifier = can.Notifier(self.bus, self.network.listeners, self.network.NOTIFIER_CYCLE)
         if heartbeat and self.controller_node_id is not None:
-            beat = can.Message(arbitration_id=frames.HEARTBEAT + self.controller_node_id, is_extended_id=False,
-                               data=frames.encode_heartbeat(ds.NMT_OPERATIONAL))
-            self._heartbeat = send_periodic(self.bus, beat, self.controller_heartbeat_period)
+            self._heartbeat = send_periodic(self.bus, self._heartbeat_message, self.controller_heartbeat_period)
         return self
 
     def close(self) -> None:
