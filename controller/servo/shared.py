@@ -132,14 +132,14 @@ class Ring(_Block):
         first = min(count, self.capacity - start)
         self.records[start:start + first] = records[:first]
         self.records[:count - first] = records[first:]
-        self._counters[HEAD] = head + count
+        self.publish(head + count)
 
     def pack_one(self, packer: struct.Struct, *values) -> None:
         """One record packed by `packer` (the dtype's layout, byte for byte) into the head's
         slot, then published: a record per call with no numpy call on the record's fields."""
         head = self.reserve(1)
         packer.pack_into(self.memory.buf, _COUNTERS.itemsize + (head % self.capacity) * self.dtype.itemsize, *values)
-        self._counters[HEAD] = head + 1
+        self.publish(head + 1)
 
     def reserve(self, count: int) -> int:
         """The writer is about to fill the `count` slots from the head (records head .. head + count - 1,
