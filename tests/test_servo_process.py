@@ -98,3 +98,17 @@ def test_a_killed_main_process_leaves_the_servo_process_to_stop_on_the_path_and_
         rate = np.abs(np.diff(rho, n=order, axis=0)) / dt ** order
         assert np.all(rate <= limit + 2 ** order * count_quantum(machine) / dt ** order), order
     np.testing.assert_array_equal(sent[-20:], np.broadcast_to(sent[-1], (20, 3)))
+
+
+def test_memory_is_locked_before_the_drives_heartbeat_starts(runtime_dir, job_files, tmp_path):
+    """mlockall holds up the servo process's other threads while it faults every page in (a
+    quarter of a second seen on a loaded machine): done after bring-up, it held up the
+    heartbeat thread past the drives' consumer time, and they faulted (EMCY 0x8130)."""
+    job_path = job_files(JOB.replace("duration: 6.0", "duration: 2.0"),
+                         machine_text(**{"channel:": "channel: locked-early"}))
+    done = subprocess.run(orthoglide("run", str(job_path), "--log", str(tmp_path / "run")), capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    events = (tmp_path / "run" / "events.log").read_text().splitlines()
+    locked = next(i for i, line in enumerate(events) if "memory locked" in line or "mlockall refused" in line)
+    assert locked < next(i for i, line in enumerate(events) if "Sending NMT command" in line)

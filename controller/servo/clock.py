@@ -311,8 +311,9 @@ def _fifo_refusal_causes(priority: int) -> str:
     return "; ".join(causes) or "cause unknown"
 
 
-def realtime_setup(priority: int = 80) -> RealtimeStatus:
-    """Ask for SCHED_FIFO at ``priority`` for the calling thread and lock all memory.
+def realtime_setup(priority: int = 80, memory: bool = True) -> RealtimeStatus:
+    """Ask for SCHED_FIFO at ``priority`` for the calling thread and, with ``memory``, lock all
+    memory (`lock_memory`).
 
     Each request that is refused is logged as one warning with its likely causes; nothing
     is retried at a lower setting and nothing is undone here. The returned status says what
@@ -333,23 +334,39 @@ def realtime_setup(priority: int = 80) -> RealtimeStatus:
         log.warning("SCHED_FIFO priority %d refused (%s): %s; the cycle clock runs under the "
                     "normal scheduler and its lateness will show it", priority,
                     error.strerror, _fifo_refusal_causes(priority))
+    locked = lock_memory() if memory else False
+    return RealtimeStatus(fifo, priority if fifo else 0, locked, previous_policy, previous_priority)
 
-    locked = False
+
+def lock_memory() -> bool:
+    """Lock the process's memory, now and to come (mlockall); whether it could (a refusal is a warning).
+
+    It takes as long as the process's pages take to fault in (a quarter of a second seen in
+    the servo process of a loaded machine), and the process's other threads wait for it
+    meanwhile: lock before any of them has a deadline (a heartbeat to send)."""
     if not sys.platform.startswith("linux"):
         log.warning("mlockall not attempted: not Linux (%s); page faults may delay cycles",
                     sys.platform)
+        return False
+    err = _mlockall(MCL_CURRENT | MCL_FUTURE)
+    if err == 0:
+        log.info("memory locked (mlockall MCL_CURRENT|MCL_FUTURE)")
+        return True
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    limit = "unlimited" if soft == resource.RLIM_INFINITY else f"{soft} bytes"
+    log.warning("mlockall refused (%s): RLIMIT_MEMLOCK is %s and CAP_IPC_LOCK %s; "
+                "page faults may delay cycles", os.strerror(err), limit,
+                "may be missing" if os.geteuid() == 0 else "is missing (not root)")
+    return False
+
+
+def unlock_memory() -> None:
+    """Undo `lock_memory`, logging it."""
+    err = _munlockall()
+    if err == 0:
+        log.info("memory unlocked (munlockall)")
     else:
-        err = _mlockall(MCL_CURRENT | MCL_FUTURE)
-        if err == 0:
-            locked = True
-            log.info("memory locked (mlockall MCL_CURRENT|MCL_FUTURE)")
-        else:
-            soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
-            limit = "unlimited" if soft == resource.RLIM_INFINITY else f"{soft} bytes"
-            log.warning("mlockall refused (%s): RLIMIT_MEMLOCK is %s and CAP_IPC_LOCK %s; "
-                        "page faults may delay cycles", os.strerror(err), limit,
-                        "may be missing" if os.geteuid() == 0 else "is missing (not root)")
-    return RealtimeStatus(fifo, priority if fifo else 0, locked, previous_policy, previous_priority)
+        log.warning("munlockall failed (%s); memory stays locked", os.strerror(err))
 
 
 def realtime_restore(status: RealtimeStatus) -> None:
@@ -359,11 +376,8 @@ def realtime_restore(status: RealtimeStatus) -> None:
         log.info("scheduler policy %d priority %d restored for this thread",
                  status.previous_policy, status.previous_priority)
     if status.memory_locked:
-        err = _munlockall()
-        if err == 0:
-            log.info("memory unlocked (munlockall)")
-        else:
-            log.warning("munlockall failed (%s); memory stays locked", os.strerror(err))
+        unlock_memory()
 
 
-__all__ = ["CycleClock", "CycleStats", "RealtimeStatus", "realtime_setup", "realtime_restore"]
+__all__ = ["CycleClock", "CycleStats", "RealtimeStatus", "lock_memory", "realtime_setup", "realtime_restore",
+           "unlock_memory"]

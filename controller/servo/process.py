@@ -38,7 +38,7 @@ from orthoglide.drivers import cia402 as ds
 from orthoglide.drivers import homing
 from orthoglide.drivers.drive import DriveError, DriveGroup
 from orthoglide.drivers.lifetime import die_with
-from orthoglide.servo.clock import realtime_restore, realtime_setup
+from orthoglide.servo.clock import lock_memory, realtime_restore, realtime_setup, unlock_memory
 from orthoglide.servo.feed import SETPOINT, SetpointFeed
 from orthoglide.servo.loop import AxisChecks, ServoLoop, StopRequest
 from orthoglide.servo.operate import COMMAND, STATUS, Operator
@@ -122,6 +122,8 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
     ring = Ring.attach(spec.setpoints[0], SETPOINT, spec.setpoints[1])
     commands = Slot.attach(spec.commands, COMMAND)
     status = Slot.attach(spec.status, STATUS)
+    # before the heartbeat starts: mlockall holds up the process's other threads while it faults everything in
+    locked = spec.realtime and lock_memory()
     bus = group = None
     try:
         try:
@@ -183,6 +185,8 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
         for block in (frames, ring, commands, status):
             block.close()
         records.close()
+        if locked:
+            unlock_memory()
 
 
 def stop_targets(machine: Machine, targets: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
@@ -194,14 +198,14 @@ def stop_targets(machine: Machine, targets: np.ndarray, velocity: np.ndarray, ac
 
 
 class _realtime:
-    """SCHED_FIFO and locked memory if wanted, the GIL handed over quickly (where other threads
-    share it: the `ServoThread`), and no collector pause in the middle of the job."""
+    """SCHED_FIFO if wanted (`serve` locked the memory before), the GIL handed over quickly
+    (where other threads share it: the `ServoThread`), and no collector pause in the middle of the job."""
 
     def __init__(self, wanted: bool):
         self.wanted = wanted
 
     def __enter__(self):
-        self.status = realtime_setup() if self.wanted else None
+        self.status = realtime_setup(memory=False) if self.wanted else None
         self.interval = sys.getswitchinterval()
         sys.setswitchinterval(SWITCH_INTERVAL)
         gc.collect()
