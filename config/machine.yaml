@@ -54,6 +54,11 @@ motion:
   rate_reserve: 0.2                   # of the joints' acceleration and jerk, kept for hold/override ramps
   max_override: 1.5                   # feed override ceiling (the job's own limits may lower it)
 
+servo:                                # how this computer runs the servo loop (see the README, "The servo's core")
+  keep_core_awake: false              # true: its core only polls when idle (faster wake-ups, a third of its CPU;
+                                      # here, a virtual machine whose other core is busy misses cycles with it)
+  # busy_tail: 150.0e-6               # s spun before each cycle (default 100 us on a core kept awake, else 150 us)
+
 home: [0.0, 0.75, 0.75]               # rho1, rho2, rho3 (m): the rest pose; jobs start with a move from it
 # outputs:                            # optional: where spindle, coolant and tool-engaged events switch
 #   spindle: {node_id: 2, object: '0x60FE:1', bit: 16, settle: 2.0}   # (see the README, "Tool outputs")

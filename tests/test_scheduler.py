@@ -7,7 +7,10 @@ busy the machine is. Speed is measured by `orthoglide bench scheduler`, not asse
 import dataclasses
 import json
 import logging
+import glob
+import os
 import random
+import time
 
 import pytest
 
@@ -46,7 +49,7 @@ def fake_clock(t, capacity=100_000, **kw):
 def test_deadlines_stay_on_the_absolute_grid_over_many_cycles():
     rng = random.Random(1)
     t = FakeTime(oversleep=lambda: rng.randrange(0, 190 * US))   # always inside the 200 us tail
-    clock = fake_clock(t)
+    clock = fake_clock(t, busy_tail_s=200e-6)
     epoch = clock.start()
     for i in range(20_000):
         assert clock.wait_next() == i
@@ -206,3 +209,73 @@ def test_bench_returns_both_loops_as_one_json_object():
                                       "p99_9_us", "max_us", "spin_us"}
         assert decoded[loop]["cycles"] == 20
     assert "sleep(period)" in format_table(result)
+
+
+def test_a_core_kept_awake_has_its_resume_latency_written_and_given_back(tmp_path):
+    file = tmp_path / "pm_qos_resume_latency_us"
+    file.write_text("0\n")
+    with scheduler.core_kept_awake(1, file) as awake:
+        assert awake and file.read_text() == scheduler.NO_IDLE_LATENCY
+    assert file.read_text() == "0"
+    with pytest.raises(RuntimeError):
+        with scheduler.core_kept_awake(1, file):
+            raise RuntimeError("the loop failed")
+    assert file.read_text() == "0"
+
+
+def test_a_core_that_cannot_be_kept_awake_is_one_warning_and_no_error(tmp_path, caplog):
+    with caplog.at_level(logging.WARNING, logger="orthoglide.servo.clock"):
+        with scheduler.core_kept_awake(1, tmp_path / "no" / "such" / "file") as awake:
+            assert not awake
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "core 1 cannot be kept out of its idle states" in warnings[0]
+
+
+def idle_usage(core: int) -> dict[str, int]:
+    """How often `core` entered each of its idle states, by name (cpuidle's counters)."""
+    states = sorted(glob.glob(f"/sys/devices/system/cpu/cpu{core}/cpuidle/state*"))
+    return {open(f"{s}/name").read().strip(): int(open(f"{s}/usage").read()) for s in states}
+
+
+def test_a_core_kept_awake_enters_no_idle_state_but_polling_while_its_thread_sleeps():
+    core = scheduler.servo_core()
+    file = scheduler.RESUME_LATENCY.format(core=core) if core is not None else ""
+    if core is None or not os.access(file, os.W_OK) or len(idle_usage(core)) < 2:
+        pytest.skip("needs two cores, a writable PM QoS resume latency and CPU idle states")
+    before = open(file).read().strip()
+    previous = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {core})
+    try:
+        halts = {name for name in idle_usage(core) if name != "POLL"}
+        start = idle_usage(core)
+        with scheduler.core_kept_awake(core) as awake:
+            assert awake
+            for _ in range(50):
+                time.sleep(0.002)
+            during = idle_usage(core)
+        for _ in range(50):
+            time.sleep(0.002)
+        after = idle_usage(core)
+    finally:
+        os.sched_setaffinity(0, previous)
+    assert all(during[name] == start[name] for name in halts), (start, during)
+    assert during["POLL"] > start["POLL"]
+    assert open(file).read().strip() == before
+    if before != scheduler.NO_IDLE_LATENCY:          # given back, the core halts again when idle
+        assert sum(after[name] - during[name] for name in halts) > 0, (during, after)
+
+
+def test_the_bench_runs_the_project_loop_as_the_servo_process_runs_and_gives_its_core_back():
+    from orthoglide.servo.clock_bench import bench
+    affinity = os.sched_getaffinity(0)
+    result = bench(0.001, 20)
+    assert os.sched_getaffinity(0) == affinity
+    rt = result["realtime"]
+    assert rt["core"] == scheduler.servo_core() and not rt["core_kept_awake"]
+    assert result["busy_tail_s"] == scheduler.BUSY_TAIL_S
+    awake = bench(0.001, 20, keep_core_awake=True)
+    assert os.sched_getaffinity(0) == affinity
+    can = rt["core"] is not None and os.access(scheduler.RESUME_LATENCY.format(core=rt["core"]), os.W_OK)
+    assert awake["realtime"]["core_kept_awake"] == can
+    assert awake["busy_tail_s"] == (scheduler.AWAKE_BUSY_TAIL_S if can else scheduler.BUSY_TAIL_S)
+    assert bench(0.001, 20, busy_tail=30e-6)["busy_tail_s"] == 30e-6

@@ -12,9 +12,11 @@ import subprocess
 import time
 
 import numpy as np
+import pytest
 
 from orthoglide.config.job import load_job
 from orthoglide.model import kinematics as kin
+from orthoglide.servo.clock import AWAKE_BUSY_TAIL_S, BUSY_TAIL_S, NO_IDLE_LATENCY, RESUME_LATENCY, servo_core
 from orthoglide.stream.validate import count_quantum, decode
 
 from bench import NODES, Bench, orthoglide, start_controller, wait_for_motion
@@ -98,6 +100,45 @@ def test_a_killed_main_process_leaves_the_servo_process_to_stop_on_the_path_and_
         rate = np.abs(np.diff(rho, n=order, axis=0)) / dt ** order
         assert np.all(rate <= limit + 2 ** order * count_quantum(machine) / dt ** order), order
     np.testing.assert_array_equal(sent[-20:], np.broadcast_to(sent[-1], (20, 3)))
+
+
+@pytest.mark.parametrize("keep_awake", [True, False])
+def test_the_servo_process_runs_on_its_core_kept_awake_if_asked_and_gives_the_core_back(runtime_dir, job_files,
+                                                                                       tmp_path, keep_awake):
+    core = servo_core()
+    if core is None:
+        pytest.skip("one core: the servo process is not pinned")
+    job_path = job_files(JOB.replace("duration: 6.0", "duration: 2.0"),
+                         machine_text(**{"channel:": "channel: core-awake",
+                                         "keep_core_awake:": f"keep_core_awake: {str(keep_awake).lower()}"}))
+    file = RESUME_LATENCY.format(core=core)
+    writable = os.access(file, os.W_OK)
+    before = open(file).read().strip() if writable else None
+    awake = keep_awake and writable
+    run = start_controller("run", str(job_path), "--log", str(tmp_path / "run"))
+    wait_for_motion(tmp_path / "run", 200)
+    during = open(file).read().strip() if writable else None
+    out, err = run.communicate(timeout=120)
+    assert run.returncode == 0, err
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    servo = summary["servo"]
+    assert servo["process"] and servo["core"] == core and servo["core_kept_awake"] == awake
+    assert servo["busy_tail_us"] == pytest.approx((AWAKE_BUSY_TAIL_S if awake else BUSY_TAIL_S) * 1e6)
+    assert 0 < summary["timing"]["spin_us"] <= servo["busy_tail_us"]     # the loop's clock spun that tail
+    if writable:
+        assert during == (NO_IDLE_LATENCY if keep_awake else before)
+        assert open(file).read().strip() == before
+
+
+def test_a_busy_tail_set_in_the_machine_file_is_the_loops(runtime_dir, job_files, tmp_path):
+    job_path = job_files(JOB.replace("duration: 6.0", "duration: 2.0"),
+                         machine_text(**{"channel:": "channel: busy-tail", "# busy_tail:": "busy_tail: 30.0e-6"}))
+    done = subprocess.run(orthoglide("run", str(job_path), "--log", str(tmp_path / "run")), capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["servo"]["busy_tail_us"] == pytest.approx(30.0)
+    assert 0 < summary["timing"]["spin_us"] <= 30.0
 
 
 def test_memory_is_locked_before_the_drives_heartbeat_starts(runtime_dir, job_files, tmp_path):

@@ -6,12 +6,14 @@ captured local bus, the state ring, the status and command slots, gc off) stream
 to the simulated drives, which answer from a process of their own; the loop runs in this
 process with the cycle clock's busy tail off (default), so that the process's CPU over the
 loop (user + system, `time.process_time`, as the run's summary measures the servo process)
-is the cycle's work plus the clock's sleeping. The baseline, in the same run before each
+is the cycle's work plus the clock's sleeping. As in a run, the loop is pinned to the
+servo's core (`servo_core`), and with `--keep-core-awake` that core is kept out of its
+halting idle states (`core_kept_awake`), as the machine file may ask. The baseline, in the same run before each
 loop: the clock alone with the same tail for as many cycles (CPU of this thread). Prints,
 per run and as mean and spread over the runs: CPU per cycle of the loop, of the clock
 alone, and their difference, the cycle's own Python and system calls. Asserts nothing.
 Run it under `py-spy record -r 2000 -f raw -o FILE -- ...` for the cycle function by function.
-Usage: tools/bench_cycle.py [--cycles N] [--runs R] [--busy-tail S]
+Usage: tools/bench_cycle.py [--cycles N] [--runs R] [--busy-tail S] [--keep-core-awake]
 """
 
 from __future__ import annotations
@@ -24,13 +26,14 @@ import sys
 import tempfile
 import time
 import uuid
+from contextlib import ExitStack
 
 import numpy as np
 
 from orthoglide.config.machine import load_machine
 from orthoglide.data import shipped
 from orthoglide.drivers.sim_drive import SimulatedDrivesProcess
-from orthoglide.servo.clock import CycleClock
+from orthoglide.servo.clock import CycleClock, core_kept_awake, servo_core
 from orthoglide.servo.feed import SETPOINT, SetpointFeed
 from orthoglide.servo.loop import AxisChecks, Outcome, ServoLoop, StopRequest
 from orthoglide.servo.operate import COMMAND, STATUS, Operator
@@ -102,13 +105,18 @@ def main() -> int:
     parser.add_argument("--cycles", type=int, default=5000)
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--busy-tail", type=float, default=0.0, help="s (default 0: the cycle's work alone)")
+    parser.add_argument("--keep-core-awake", action="store_true", help="keep the loop's core out of its halting idle states")
     args = parser.parse_args()
     machine = load_machine(shipped("machine.yaml"))
     os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.mkdtemp())
     channel = f"bench-{uuid.uuid4().hex[:12]}"
     cycle = machine.motion.cycle_time
     loops, clocks = [], []
-    with SimulatedDrivesProcess("local", channel, [d.node_id for d in machine.drives]):
+    core, awake = servo_core(), False
+    with SimulatedDrivesProcess("local", channel, [d.node_id for d in machine.drives]), ExitStack() as stack:
+        if core is not None:                 # the drives' process started first: it keeps every core
+            os.sched_setaffinity(0, {core})
+            awake = args.keep_core_awake and stack.enter_context(core_kept_awake(core))
         for run in range(args.runs):
             clocks.append(clock_alone(cycle, args.cycles, args.busy_tail))
             loops.append(loop_once(machine, channel, args.cycles, args.busy_tail))
@@ -116,7 +124,8 @@ def main() -> int:
                   f"the cycle's own {loops[-1] - clocks[-1]:7.1f}", flush=True)
     own = [a - b for a, b in zip(loops, clocks)]
     spread = (lambda xs: f"{min(xs):.1f}-{max(xs):.1f}")
-    print(f"\n{args.runs} runs of {args.cycles} cycles, busy tail {args.busy_tail * 1e6:g} us: "
+    where = "unpinned" if core is None else f"core {core}" + (" kept awake" if awake else ", halting when idle")
+    print(f"\n{args.runs} runs of {args.cycles} cycles, {where}, busy tail {args.busy_tail * 1e6:g} us: "
           f"loop mean {statistics.mean(loops):.1f} us/cycle ({spread(loops)}), clock alone "
           f"{statistics.mean(clocks):.1f} ({spread(clocks)}), the cycle's own {statistics.mean(own):.1f} "
           f"({spread(own)})")

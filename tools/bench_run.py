@@ -7,10 +7,13 @@ cycle clock alone, the baseline), then the paper job end to end on the embedded 
 plain, with a CPU hog on every core but the servo's, and with a control client polling
 the status at 50 Hz (`orthoglide ctl RUN status 50`). Prints, per case, the loop's
 lateness p50 / p99 / p99.9 / max, late and missed cycles, and the servo process's CPU
-per cycle and share of a core (from the run's summary.json). The goals (issues 18 and
-14): p99 and p99.9 within 2x the clock alone, p99 under 10 us, no missed cycle, under 0.3
-of a core; the status client costs the loop under 5 us at p99. Asserts nothing.
-Usage: tools/bench_run.py [--job JOB] [--no-hog] [--no-client]
+per cycle and share of a core (from the run's summary.json). The clock alone runs as
+the job's machine file runs the servo loop (its `servo` settings: the core kept awake or
+not, the busy tail); `--keep-core-awake` runs a copy of the job whose machine file keeps
+it awake. The goals (issues 18 and 14): p99 and p99.9 within 2x the clock alone, p99
+under 10 us, no missed cycle, under 0.3 of a core; the status client costs the loop
+under 5 us at p99. Asserts nothing.
+Usage: tools/bench_run.py [--job JOB] [--keep-core-awake] [--no-hog] [--no-client]
 """
 
 from __future__ import annotations
@@ -25,6 +28,10 @@ import tempfile
 import time
 from pathlib import Path
 
+import yaml
+
+from orthoglide.config.job import load_job
+from orthoglide.config.machine import Servo
 from orthoglide.data import shipped
 
 GOALS = {"p99 us": 10.0, "times clock": 2.0, "cores": 0.3, "client us": 5.0}
@@ -34,8 +41,12 @@ def orthoglide(*args: str, **kw) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "orthoglide", *args], capture_output=True, text=True, **kw)
 
 
-def clock_alone(cycles: int) -> dict:
-    done = orthoglide("bench", "scheduler", "--cycles", str(cycles), "--json", check=True)
+def clock_alone(cycles: int, servo: Servo) -> dict:
+    """`orthoglide bench scheduler` with the servo loop's settings."""
+    options = ["--keep-core-awake"] * servo.keep_core_awake
+    if servo.busy_tail is not None:
+        options += ["--busy-tail", repr(servo.busy_tail)]
+    done = orthoglide("bench", "scheduler", "--cycles", str(cycles), "--json", *options, check=True)
     figures = json.loads(done.stdout)
     return figures["project"]
 
@@ -65,9 +76,23 @@ def run(job: str, log: Path, client: bool) -> dict:
     if command.returncode != 0:
         raise SystemExit(f"orthoglide run failed ({command.returncode}): {err.strip().splitlines()[-1:]}")
     summary = json.loads((log / "summary.json").read_text())
-    figures = dict(summary["timing"], **{k: summary["servo"][k] for k in ("cpu_per_cycle_us", "cores", "process")})
+    figures = dict(summary["timing"], **{k: summary["servo"][k] for k in ("cpu_per_cycle_us", "cores", "process",
+                                                                            "core_kept_awake", "busy_tail_us")})
     figures["status lines"] = lines
     return figures
+
+
+def awake_copy(job: str, directory: Path) -> str:
+    """A copy of the job whose machine file keeps the servo's core awake."""
+    machine = Path(load_job(job).machine.file)
+    text = yaml.safe_load(machine.read_text())
+    text.setdefault("servo", {})["keep_core_awake"] = True
+    (directory / "machine.yaml").write_text(yaml.safe_dump(text))
+    job_text = yaml.safe_load(Path(job).read_text())
+    job_text["machine"] = "machine.yaml"
+    copy = directory / Path(job).name
+    copy.write_text(yaml.safe_dump(job_text))
+    return str(copy)
 
 
 def row(name: str, f: dict) -> str:
@@ -79,13 +104,17 @@ def row(name: str, f: dict) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--job", default=str(shipped("jobs/paper-circle.yaml")))
+    parser.add_argument("--keep-core-awake", action="store_true", help="the job's machine file with servo.keep_core_awake")
     parser.add_argument("--no-hog", action="store_true")
     parser.add_argument("--no-client", action="store_true")
     args = parser.parse_args()
     cores = sorted(os.sched_getaffinity(0))
     cases = []
     with tempfile.TemporaryDirectory() as tmp:
-        base = clock_alone(10_000)
+        if args.keep_core_awake:
+            args.job = awake_copy(args.job, Path(tmp))
+        servo = load_job(args.job).machine.servo
+        base = clock_alone(10_000, servo)
         cases.append(("clock alone (baseline)", base))
         cases.append(("run", run(args.job, Path(tmp) / "run", client=False)))
         if not args.no_client:
@@ -95,7 +124,7 @@ def main() -> int:
             for h in hogs:
                 h.start()
             try:
-                cases.append(("clock alone, CPU hog", clock_alone(10_000)))
+                cases.append(("clock alone, CPU hog", clock_alone(10_000, servo)))
                 cases.append(("run, CPU hog on the other cores", run(args.job, Path(tmp) / "hog", client=False)))
             finally:
                 for h in hogs:
@@ -108,7 +137,9 @@ def main() -> int:
     print(f"\nrun against the clock alone: p99 {plain['p99_us'] / base['p99_us']:.1f}x, "
           f"p99.9 {plain['p99_9_us'] / base['p99_9_us']:.1f}x (goal within {GOALS['times clock']:g}x)")
     print(f"goals: p99 < {GOALS['p99 us']:g} us, 0 missed, < {GOALS['cores']:g} of a core; "
-          f"the servo loop {'in a process of its own' if plain['process'] else 'in a thread'}")
+          f"the servo loop {'in a process of its own' if plain['process'] else 'in a thread'}, its core "
+          f"{'kept awake' if plain['core_kept_awake'] else 'left its idle states'}, busy tail "
+          f"{plain['busy_tail_us']:g} us")
     if "run, status client at 50 Hz" in dict(cases):
         client = dict(cases)["run, status client at 50 Hz"]
         print(f"status client: {client['status lines']} lines; p99 {client['p99_us'] - plain['p99_us']:+.2f} us "

@@ -643,7 +643,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--channel", help="bus channel, e.g. vcan0 or can0")
     run.add_argument("--log", help="run log directory (default runs/DATE-TIME, made unique)")
     run.add_argument("--overwrite", action="store_true", help="replace the run log already in --log")
-    run.add_argument("--no-realtime", action="store_true", help="do not ask for SCHED_FIFO and locked memory")
+    run.add_argument("--no-realtime", action="store_true",
+                     help="do not ask for SCHED_FIFO, locked memory and the servo's core kept awake")
     run.add_argument("--no-keys", action="store_true",
                      help="do not take keys from the terminal (space hold/resume, + - override, Esc or q stop)")
     run.add_argument("--optional-stop", action="store_true",
@@ -707,7 +708,7 @@ def build_parser() -> argparse.ArgumentParser:
             command.add_argument("--log", help="run log directory (default runs/DATE-TIME, made unique)")
             command.add_argument("--overwrite", action="store_true", help="replace the run log already in --log")
             command.add_argument("--no-realtime", action="store_true",
-                                 help="do not ask for SCHED_FIFO and locked memory")
+                                 help="do not ask for SCHED_FIFO, locked memory and the servo's core kept awake")
 
     status = commands.add_parser("status", help="every drive's state, position and error, and the tool's pose")
     on_the_bus(status, moves=False)

@@ -143,6 +143,14 @@ class Motion:
 
 
 @dataclass(frozen=True)
+class Servo:
+    """How this computer runs the servo loop: its core's idle states and its clock's busy tail."""
+
+    keep_core_awake: bool = False      # the servo's core kept out of its halting idle states while it runs
+    busy_tail: float | None = None     # s, spun before each deadline; None: the clock's for the core
+
+
+@dataclass(frozen=True)
 class Machine:
     """A whole, validated machine file."""
 
@@ -155,6 +163,7 @@ class Machine:
     home: np.ndarray | None = None   # (3,) m: where the machine rests between jobs, if known
     homing_order: tuple[str, ...] = ()   # the joints that need homing, in the order they home
     outputs: tuple[ToolOutput, ...] = ()  # where the tool events go; none: they are logged only
+    servo: Servo = Servo()
 
     def settle_time(self, kind: str) -> float:
         """s the motion holds after a tool event of `kind` for the outputs it switches."""
@@ -546,13 +555,23 @@ def _motion(root: Section) -> Motion:
     return result
 
 
+def _servo(root: Section, cycle_time: float) -> Servo:
+    servo = root.section("servo", None)
+    result = Servo(servo.boolean("keep_core_awake", False),
+                   servo.number("busy_tail", None, min=0.0, max=cycle_time / 2, unit="s"))
+    servo.done()
+    return result
+
+
 def load_machine(path: str | Path) -> Machine:
     """Read and check a machine file; raises `ConfigError` naming file, line and key."""
     root = load_section(path)
     joints = _joints(root)
     drives = _drives(root, joints)
-    machine = Machine(str(path), _geometry(root), joints, drives, _bus(root, drives), _motion(root),
-                      _home(root, joints), _homing_order(root, drives), _outputs(root, drives))
+    motion = _motion(root)
+    machine = Machine(str(path), _geometry(root), joints, drives, _bus(root, drives), motion,
+                      _home(root, joints), _homing_order(root, drives), _outputs(root, drives),
+                      _servo(root, motion.cycle_time))
     _check_encoding(root, machine)
     root.done()
     return machine

@@ -43,6 +43,7 @@ from orthoglide.run.checks import StreamCheck, bus_load, bus_load_fact, check_jo
 from orthoglide.run.producer import Producer, ProducerError
 from orthoglide.run.control import CommandQueue, ControlError, ControlServer, slot_status
 from orthoglide.run.keys import Keys
+from orthoglide.servo.clock import busy_tail_for, core_kept_awake, servo_core
 from orthoglide.servo.feed import SETPOINT
 from orthoglide.servo.operate import COMMAND, PAUSE, STATUS, Code, pause_table, pause_words
 from orthoglide.servo.loop import AxisChecks, LoopResult, Outcome
@@ -199,8 +200,15 @@ def run_stream(machine: Machine, prepare: Prepare, *, interface: str, channel: s
             stack.enter_context(SimulatedDrivesProcess(interface, channel, [d.node_id for d in machine.drives],
                                                        positions=home_counts_of(machine, power_on),
                                                        eds=[str(d.eds) for d in machine.drives]))
-        spec = ServoSpec(machine, arguments, _axis_checks(machine), *shared.names, realtime=realtime)
-        servo = (ServoProcess if interface in CROSS_PROCESS and simulated is None else ServoThread)(spec)
+        in_process = interface in CROSS_PROCESS and simulated is None
+        core = servo_core() if in_process else None
+        # the core stays awake until the servo process is done (`_finish` runs first)
+        awake = (core is not None and realtime and machine.servo.keep_core_awake
+                 and stack.enter_context(core_kept_awake(core)))
+        tail = machine.servo.busy_tail if machine.servo.busy_tail is not None else busy_tail_for(awake)
+        spec = ServoSpec(machine, arguments, _axis_checks(machine), *shared.names, realtime=realtime, core=core,
+                         busy_tail_s=tail)
+        servo = (ServoProcess if in_process else ServoThread)(spec)
         stack.callback(_finish, servo, machine, arguments, summary)
         kind, *said = _receive(servo)
         if kind == "unreachable":
@@ -248,7 +256,8 @@ def run_stream(machine: Machine, prepare: Prepare, *, interface: str, channel: s
         summary.update(outcome=result.outcome.value, reason=result.reason, cycles=result.cycles,
                        stop_cycle=result.stop_cycle, worst_following_error_m=result.worst_following_error,
                        timing=result.timing, faults=faults, send_retries=retries,
-                       servo={"process": isinstance(servo, ServoProcess), "cpu_s": cpu,
+                       servo={"process": in_process, "core": core, "core_kept_awake": awake,
+                              "busy_tail_us": spec.busy_tail_s * 1e6, "cpu_s": cpu,
                               "cpu_per_cycle_us": cpu / max(result.cycles, 1) * 1e6,
                               "cores": cpu / max(result.cycles * cycle, 1e-9)})
         for pause, taken in zip(summary.get("pauses", ()), result.paused_at):

@@ -11,9 +11,15 @@ the scheduling of the thread that runs it.
 How a cycle is released (`CycleClock.wait_next`): the clock sleeps to ``deadline - busy_tail``
 (``time.sleep`` may wake tens to hundreds of microseconds late, more under load) and then
 busy-waits the tail on the clock itself, so the usual sleep overshoot is absorbed by the tail.
-The tail is spun, not slept: it costs the core (`CycleStats.spin_us`, about 160 us of a
-1 ms cycle on this project's 2-core machine; a kernel that wakes sleepers within a few
-tens of microseconds, PREEMPT_RT, takes a shorter one: ``busy_tail_s``). A tail that
+The tail is spun, not slept: it costs the core (`CycleStats.spin_us`, about 110 us of a
+1 ms cycle on this project's 2-core machine with the 150 us tail, 165 us with 200 us for
+the same lateness in eight runs of `tools/bench_run.py`; a kernel that wakes sleepers
+within a few tens of microseconds, PREEMPT_RT, takes a shorter one: ``busy_tail_s``,
+the machine file's ``servo.busy_tail``). How late a sleep wakes depends most on what the
+core does while it sleeps: a core that halts (a C-state; in a virtual machine, a virtual
+CPU the host takes back) wakes late and with cold caches; `core_kept_awake` keeps the
+servo's core out of every idle state but polling, and the tail on such a core is
+`AWAKE_BUSY_TAIL_S`. A tail that
 follows the overshoot (up when a sleep reaches it, down otherwise) was tried: it spun
 about 98 us instead, and the 99.9th percentile of lateness doubled; so did a timer
 slack of 1 ns (prctl PR_SET_TIMERSLACK) against the default. So was working in the tail
@@ -48,9 +54,10 @@ import os
 import resource
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -58,7 +65,11 @@ log = logging.getLogger(__name__)
 
 NS_PER_S = 1_000_000_000
 PERCENTILES = (50.0, 90.0, 99.0, 99.9)
-BUSY_TAIL_S = 200e-6          # the default busy tail (see the module's docstring)
+BUSY_TAIL_S = 150e-6          # the default busy tail (see the module's docstring)
+AWAKE_BUSY_TAIL_S = 100e-6    # the busy tail on a core that `core_kept_awake` keeps out of halting
+#: A core's PM QoS resume latency: the longest an idle state it enters may take to leave
+RESUME_LATENCY = "/sys/devices/system/cpu/cpu{core}/power/pm_qos_resume_latency_us"
+NO_IDLE_LATENCY = "n/a"       # written there: no idle state that takes any time to leave (polling only)
 
 # mlockall(2) flags for Linux on x86, arm and riscv (alpha, powerpc and sparc differ).
 MCL_CURRENT = 1
@@ -379,5 +390,57 @@ def realtime_restore(status: RealtimeStatus) -> None:
         unlock_memory()
 
 
-__all__ = ["CycleClock", "CycleStats", "RealtimeStatus", "lock_memory", "realtime_setup", "realtime_restore",
-           "unlock_memory"]
+def servo_core() -> int | None:
+    """The core for the cycle loop alone: the last of this process's, where it has more than one."""
+    cores = sorted(os.sched_getaffinity(0))
+    return cores[-1] if len(cores) > 1 else None
+
+
+def busy_tail_for(awake: bool) -> float:
+    """The default busy tail for a core kept awake (`core_kept_awake`) or not."""
+    return AWAKE_BUSY_TAIL_S if awake else BUSY_TAIL_S
+
+
+@contextmanager
+def core_kept_awake(core: int, path: str | Path | None = None) -> Iterator[bool]:
+    """Keep `core` out of every idle state but polling while the block runs; yields whether it could.
+
+    A sleep on a core that halted wakes late (tens of microseconds on this machine, more
+    where the host runs others meanwhile) and finds its caches cold: on this project's
+    2-core virtual machine, the servo cycle's own work took 76-116 us after a halt and
+    46-99 us after polling (means of runs of `tools/bench_cycle.py`). The request is the
+    core's PM QoS resume latency (`RESUME_LATENCY`, or `path`): `NO_IDLE_LATENCY`, which
+    leaves the core only its polling idle state (the limit cyclictest's
+    ``--deepest-idle-state`` puts on the cores it measures); the other cores keep their
+    idle states (the whole machine's request, /dev/cpu_dma_latency, made both virtual
+    CPUs poll here, and the host then took them away for 4 ms at a time more often). A
+    polling core is a busy one to a host: in a virtual machine whose other cores are
+    saturated, the host takes it away for milliseconds (the machine file's
+    ``servo.keep_core_awake`` is off by default for that). The value the file had is
+    written back when the block ends; a process killed meanwhile leaves the core polling
+    until the next write. A request refused (not root, a kernel without CPU idle states)
+    is one warning and yields False.
+    """
+    file = Path(path if path is not None else RESUME_LATENCY.format(core=core))
+    try:
+        previous = file.read_text().strip()
+        file.write_text(NO_IDLE_LATENCY)
+    except OSError as error:
+        log.warning("core %d cannot be kept out of its idle states (%s: %s); its sleeps wake later "
+                    "and the cycle clock spins a longer tail", core, file, error.strerror or error)
+        yield False
+        return
+    log.info("core %d kept out of its idle states but polling (%s was %s)", core, file, previous)
+    try:
+        yield True
+    finally:
+        try:
+            file.write_text(previous)
+            log.info("core %d's idle states back (%s)", core, previous)
+        except OSError as error:
+            log.warning("core %d's idle states not restored (%s: %s): it keeps polling when idle",
+                        core, file, error.strerror or error)
+
+
+__all__ = ["AWAKE_BUSY_TAIL_S", "BUSY_TAIL_S", "CycleClock", "busy_tail_for", "CycleStats", "RealtimeStatus", "core_kept_awake",
+           "lock_memory", "realtime_setup", "realtime_restore", "servo_core", "unlock_memory"]

@@ -4,7 +4,8 @@
 the main process's verdict on the job from those positions; on "go" it enables them,
 runs the `ServoLoop` on the setpoint ring, and brings them down, whatever happened. It
 runs in a process of its own (`ServoProcess`: spawned, so it carries none of the
-planner's memory; pinned to the last core; SCHED_FIFO and locked memory), where in the
+planner's memory; pinned to the last core, which the main process keeps out of its
+halting idle states while it runs; SCHED_FIFO and locked memory), where in the
 cyclic phase no other Python thread shares its interpreter. With python-can's
 `virtual` bus, whose frames do not leave a process, it runs in a thread of the main
 process instead (`ServoThread`), with the same code and the same shared memory.
@@ -38,7 +39,7 @@ from orthoglide.drivers import cia402 as ds
 from orthoglide.drivers import homing
 from orthoglide.drivers.drive import DriveError, DriveGroup
 from orthoglide.drivers.lifetime import die_with
-from orthoglide.servo.clock import lock_memory, realtime_restore, realtime_setup, unlock_memory
+from orthoglide.servo.clock import BUSY_TAIL_S, lock_memory, realtime_restore, realtime_setup, unlock_memory
 from orthoglide.servo.feed import SETPOINT, SetpointFeed
 from orthoglide.servo.loop import AxisChecks, ServoLoop, StopRequest
 from orthoglide.servo.operate import COMMAND, STATUS, Operator
@@ -67,6 +68,8 @@ class ServoSpec:
     commands: str
     status: str
     realtime: bool
+    core: int | None = None         # the core the servo process is pinned to (None: not pinned)
+    busy_tail_s: float = BUSY_TAIL_S    # the cycle clock's, for the core's idle states (`core_kept_awake`)
 
 
 def drive_group(machine: Machine, bus: can.BusABC, watchdog: bool = True) -> DriveGroup:
@@ -157,7 +160,7 @@ def serve(spec: ServoSpec, conn, stop: StopRequest) -> None:
             per_row = cycle * np.array([d.counts_per_meter * d.sign for d in machine.drives])
             loop = ServoLoop(group, SetpointFeed(ring, total), cycle, spec.checks, records, stop,
                              lambda *state: stop_targets(machine, *state), operator, status, per_row,
-                             machine.quick_stop_time, pauses, output_table(machine, events))
+                             machine.quick_stop_time, pauses, output_table(machine, events), spec.busy_tail_s)
             with _realtime(spec.realtime):
                 cpu = time.process_time()
                 result = loop.run()                              # a fault inside is its result
@@ -241,7 +244,7 @@ class ServoThread:
 
 
 class ServoProcess:
-    """`serve` in a process of its own, pinned to the last core where there is more than one."""
+    """`serve` in a process of its own, pinned to `spec.core` (`servo_core`) if set."""
 
     def __init__(self, spec: ServoSpec):
         context = multiprocessing.get_context("spawn")
@@ -281,9 +284,8 @@ def _main(spec: ServoSpec, conn, parent: int) -> None:
     signal.signal(signal.SIGTERM, lambda *_: stop.once("SIGTERM: the main process died or the system is stopping",
                                                        signal.SIGTERM))
     die_with(parent)
-    cores = sorted(os.sched_getaffinity(0))
-    if len(cores) > 1:
-        os.sched_setaffinity(0, {cores[-1]})
+    if spec.core is not None:
+        os.sched_setaffinity(0, {spec.core})
     serve(spec, _LockedConnection(conn, lock), stop)
 
 
