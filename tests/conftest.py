@@ -46,9 +46,9 @@ def job():
 @pytest.fixture(scope="session")
 def stream(job):
     """The paper job's validated setpoint stream from the machine's home."""
-    from orthoglide.plan.planner import plan_job
+    from orthoglide.plan.planner import schedule_job
     from orthoglide.run.checks import slowed_stream
-    return slowed_stream(job, job.machine.home, plan_job(job))
+    return slowed_stream(job, job.machine.home, schedule_job(job))
 
 
 @pytest.fixture

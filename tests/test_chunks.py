@@ -68,7 +68,7 @@ def test_the_first_pass_slows_down_as_the_whole_job_does(job_files):
     machine = machine_text(**{"slider_b: {min": "slider_b: {min: 0.0, max: 1.5, max_velocity: 0.1, "
                                                 "max_acceleration: 20.0, max_jerk: 500.0}"})
     job = load_job(job_files(PAPER_JOB_TEXT.replace("optimal", "least_norm"), machine))  # no joint bounds in its law
-    whole = slowed_stream(job, job.machine.home, plan_job(job))
+    whole = slowed_stream(job, job.machine.home, schedule_job(job))
     targets = validate(whole, job.machine).targets
     check, kept = checked_stream(job, job.machine.home, keep=True, seconds=3.0)
     assert whole.time_scale > 1.3 and check.time_scale == whole.time_scale

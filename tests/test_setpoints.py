@@ -11,7 +11,7 @@ from orthoglide.stream.stop import controlled_stop
 from orthoglide.stream.validate import validate
 from orthoglide.cli.main import main
 from orthoglide.config.job import load_job
-from orthoglide.plan.planner import plan_job
+from orthoglide.plan.planner import plan_job, schedule_job
 
 from conftest import PAPER_JOB, PAPER_JOB_TEXT, machine_text
 
@@ -104,7 +104,7 @@ def tight_job(job_files, velocity):
 def test_too_tight_limits_slow_the_whole_job_down_consistently(job_files):
     job = tight_job(job_files, 0.1)
     fast = plan_job(job)
-    stream = slowed_stream(job, None, fast)
+    stream = slowed_stream(job, None, schedule_job(job))
     report = validate(stream, job.machine)
     assert stream.time_scale > 1.3 and stream.stretch > 0.3
     assert stream.path_duration == pytest.approx(fast.t[-1] * stream.time_scale, abs=job.machine.motion.cycle_time)
@@ -114,10 +114,25 @@ def test_too_tight_limits_slow_the_whole_job_down_consistently(job_files):
     assert np.max(np.abs(np.linalg.norm(tool - [0.1, 0.55], axis=1) - 0.4)) < 10e-6
 
 
+def test_slowing_the_whole_job_down_times_its_path_only_once(job_files, monkeypatch):
+    from orthoglide.plan import planner
+    job = tight_job(job_files, 0.1)
+    schedule = schedule_job(job)
+    slowed_once = slowed_stream(job, None, schedule)
+
+    def timed_again(*_):
+        raise AssertionError("the job's path was timed again")
+
+    monkeypatch.setattr(planner, "timed_path", timed_again)
+    again = slowed_stream(job, None, schedule)
+    assert again.time_scale == slowed_once.time_scale > 1.3
+    np.testing.assert_array_equal(again.position, slowed_once.position)
+
+
 def test_limits_far_too_tight_are_refused_with_a_clear_message(job_files, capsys):
     job = tight_job(job_files, 0.01)
     with pytest.raises(sp.SetpointError, match="times slower"):
-        slowed_stream(job, None, plan_job(job))
+        slowed_stream(job, None, schedule_job(job))
     assert main(["setpoints", job.file]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "lower the feed" in err[0]

@@ -23,7 +23,7 @@ import numpy as np
 from orthoglide.config.yamlfile import ConfigError
 from orthoglide.data import DEFAULT_MACHINE, shipped
 from orthoglide.config.job import OBJECTIVES, STRATEGIES, load_job
-from orthoglide.plan.planner import PlanError, plan_job, write_csv
+from orthoglide.plan.planner import PlanError, plan_job, schedule_job, write_csv
 from orthoglide.plan.timelaw import TimeLawError
 
 EXIT_FAULT = 1
@@ -132,8 +132,7 @@ def _setpoints(args, job):
     from orthoglide.run.checks import slowed_stream
     from orthoglide.stream.validate import validate
 
-    plan = plan_job(job, args.strategy)
-    stream = slowed_stream(job, _start_pose(args, job), plan)
+    stream = slowed_stream(job, _start_pose(args, job), schedule_job(job, args.strategy))
     report = validate(stream, job.machine)
     return stream, report
 

@@ -24,7 +24,7 @@ from orthoglide.drivers.feedback import HEARTBEAT_TIMEOUT_PERIODS
 from orthoglide.model import kinematics as kin
 from orthoglide.model.path import ToolEvent
 from orthoglide.model.differences import ORDERS, UNITS, differences
-from orthoglide.plan.planner import Plan, PlanError, Schedule, plan_job, schedule_job, slowed
+from orthoglide.plan.planner import PlanError, Schedule, plan_rows, schedule_job, slowed
 from orthoglide.stream import chunks as ch
 from orthoglide.stream import setpoints as sp
 from orthoglide.stream.ahead import windows_ahead
@@ -107,21 +107,24 @@ def slower(scale: float, needed: float, planned_duration: float, machine: Machin
     return scale
 
 
-def slowed_stream(job: Job, start_pose: np.ndarray | None, plan: Plan) -> sp.Setpoints:
-    """The whole setpoint stream of the job, planned again slower (every axis together) until it keeps time.
+def slowed_stream(job: Job, start_pose: np.ndarray | None, schedule: Schedule) -> sp.Setpoints:
+    """The whole setpoint stream of the job's schedule, slowed (every axis together) until it keeps time.
 
-    The setpoint stage never re-plans; this is where the job's owner does, up to
-    `limits.MAX_SLOW_DOWN` times slower than the job's own feeds, beyond which it is refused.
-    `checked_stream` does the same in chunks. The stream is generated within `Machine.reserved`
-    limits: the rest is the rate ramps'.
+    The setpoint stage never re-plans; this is where the job's owner slows the schedule
+    (`planner.slowed`: nothing planned again), up to `limits.MAX_SLOW_DOWN` times slower
+    than the job's own feeds, beyond which it is refused. `checked_stream` does the same
+    in chunks. The stream is generated within `Machine.reserved` limits: the rest is the
+    rate ramps'.
     """
     machine = job.machine.reserved()
+    plan = plan_rows(schedule, 0, schedule.count)
     planned_duration = float(plan.t[-1])
     scale, needed = 1.0, sp.needed_time_scale(plan, machine)
     while True:
         if needed > 1.0 + 1e-12:
             scale = slower(scale, needed, planned_duration, job.machine, ("MAX_CYCLES", MAX_CYCLES))
-            plan = plan_job(job, plan.strategy, time_scale=scale)
+            slow = slowed(schedule, scale)
+            plan = plan_rows(slow, 0, slow.count)
         try:
             return sp.generate(plan, machine, start_pose, time_scale=scale, planned_duration=planned_duration)
         except sp.Stretched as exc:
