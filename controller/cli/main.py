@@ -630,7 +630,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="joint positions (m) the approach starts from (default: the machine's home)")
     check.set_defaults(run=cmd_check, strategy=None)
 
-    bench = commands.add_parser("bench", help="benchmarks: bench scheduler [--period S] [--cycles N] [--json]")
+    bench = commands.add_parser("bench", help="benchmarks: bench scheduler [--period S] [--cycles N] "
+                                              "[--busy-tail S] [--keep-core-awake] [--json] [--no-realtime]")
     bench.add_argument("what", choices=("scheduler",))
     bench.add_argument("options", nargs=argparse.REMAINDER)
     bench.set_defaults(run=cmd_bench)
