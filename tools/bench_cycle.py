@@ -26,14 +26,13 @@ import sys
 import tempfile
 import time
 import uuid
-from contextlib import ExitStack
 
 import numpy as np
 
 from orthoglide.config.machine import load_machine
 from orthoglide.data import shipped
 from orthoglide.drivers.sim_drive import SimulatedDrivesProcess
-from orthoglide.servo.clock import CycleClock, core_kept_awake, servo_core
+from orthoglide.servo.clock import CycleClock, on_servo_core
 from orthoglide.servo.feed import SETPOINT, SetpointFeed
 from orthoglide.servo.loop import AxisChecks, Outcome, ServoLoop, StopRequest
 from orthoglide.servo.operate import COMMAND, STATUS, Operator
@@ -112,11 +111,9 @@ def main() -> int:
     channel = f"bench-{uuid.uuid4().hex[:12]}"
     cycle = machine.motion.cycle_time
     loops, clocks = [], []
-    core, awake = servo_core(), False
-    with SimulatedDrivesProcess("local", channel, [d.node_id for d in machine.drives]), ExitStack() as stack:
-        if core is not None:                 # the drives' process started first: it keeps every core
-            os.sched_setaffinity(0, {core})
-            awake = args.keep_core_awake and stack.enter_context(core_kept_awake(core))
+    # the drives' process started first, so that it keeps every core
+    with SimulatedDrivesProcess("local", channel, [d.node_id for d in machine.drives]), \
+            on_servo_core(args.keep_core_awake) as (core, awake):
         for run in range(args.runs):
             clocks.append(clock_alone(cycle, args.cycles, args.busy_tail))
             loops.append(loop_once(machine, channel, args.cycles, args.busy_tail))

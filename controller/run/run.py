@@ -205,9 +205,8 @@ def run_stream(machine: Machine, prepare: Prepare, *, interface: str, channel: s
         # the core stays awake until the servo process is done (`_finish` runs first)
         awake = (core is not None and realtime and machine.servo.keep_core_awake
                  and stack.enter_context(core_kept_awake(core)))
-        tail = machine.servo.busy_tail if machine.servo.busy_tail is not None else busy_tail_for(awake)
         spec = ServoSpec(machine, arguments, _axis_checks(machine), *shared.names, realtime=realtime, core=core,
-                         busy_tail_s=tail)
+                         busy_tail_s=busy_tail_for(awake, machine.servo.busy_tail))
         servo = (ServoProcess if in_process else ServoThread)(spec)
         stack.callback(_finish, servo, machine, arguments, summary)
         kind, *said = _receive(servo)

@@ -396,9 +396,31 @@ def servo_core() -> int | None:
     return cores[-1] if len(cores) > 1 else None
 
 
-def busy_tail_for(awake: bool) -> float:
-    """The default busy tail for a core kept awake (`core_kept_awake`) or not."""
+def busy_tail_for(awake: bool, configured: float | None = None) -> float:
+    """The busy tail: `configured` if given, else the default for a core kept awake (`core_kept_awake`) or not."""
+    if configured is not None:
+        return configured
     return AWAKE_BUSY_TAIL_S if awake else BUSY_TAIL_S
+
+
+@contextmanager
+def on_servo_core(keep_awake: bool) -> Iterator[tuple[int | None, bool]]:
+    """The calling thread pinned to the servo's core (`servo_core`) for the block, the core kept
+    awake if asked, as a run runs the servo process: yields (core or None, kept awake)."""
+    core = servo_core()
+    if core is None:
+        yield None, False
+        return
+    previous = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {core})
+    try:
+        if keep_awake:
+            with core_kept_awake(core) as awake:
+                yield core, awake
+        else:
+            yield core, False
+    finally:
+        os.sched_setaffinity(0, previous)
 
 
 @contextmanager
@@ -443,4 +465,4 @@ def core_kept_awake(core: int, path: str | Path | None = None) -> Iterator[bool]
 
 
 __all__ = ["AWAKE_BUSY_TAIL_S", "BUSY_TAIL_S", "CycleClock", "busy_tail_for", "CycleStats", "RealtimeStatus", "core_kept_awake",
-           "lock_memory", "realtime_setup", "realtime_restore", "servo_core", "unlock_memory"]
+           "lock_memory", "on_servo_core", "realtime_setup", "realtime_restore", "servo_core", "unlock_memory"]

@@ -26,14 +26,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import time
-from contextlib import ExitStack
+from contextlib import nullcontext
 from dataclasses import asdict
 
 from orthoglide.config.limits import MAX_CYCLES
-from orthoglide.servo.clock import (CycleClock, CycleStats, busy_tail_for, core_kept_awake, realtime_restore,
-                                    realtime_setup, servo_core)
+from orthoglide.servo.clock import (CycleClock, CycleStats, busy_tail_for, on_servo_core, realtime_restore,
+                                    realtime_setup)
 
 DEFAULT_PRIORITY = 80
 
@@ -71,15 +70,8 @@ def bench(period: float = 0.001, cycles: int = 5000, use_realtime: bool = True,
     late_threshold = CycleClock(period, 1).late_threshold_ns / 1000.0
     naive = _naive(period, cycles)
     absolute = _clocked(period, cycles, 0.0)
-    core = servo_core() if use_realtime else None
-    with ExitStack() as stack:
-        awake = False
-        if core is not None:
-            stack.callback(os.sched_setaffinity, 0, os.sched_getaffinity(0))
-            os.sched_setaffinity(0, {core})
-            awake = keep_core_awake and stack.enter_context(core_kept_awake(core))
-        if busy_tail is None:
-            busy_tail = busy_tail_for(awake)
+    with on_servo_core(keep_core_awake) if use_realtime else nullcontext((None, False)) as (core, awake):
+        busy_tail = busy_tail_for(awake, busy_tail)
         status = realtime_setup(priority) if use_realtime else None
         try:
             project = _clocked(period, cycles, busy_tail)
